@@ -41,7 +41,7 @@ class Train:
     model_based: bool = False
     """NAF with model-based acceleration (Gu et al. 2016, Alg. 2): imagination rollouts on a fitted
     TVLG or a global NN (model=nn); options via --set (model, imagination_steps, tvlg_prior,
-    ilqg_exploration, policy_prob, nn_width, nn_updates, ...)."""
+    ilqg_exploration, mb_policy_prob, nn_width, nn_updates, ...)."""
 
 
 @dataclasses.dataclass

@@ -112,6 +112,9 @@ class HParams(NamedTuple):
     noise_theta: Any = 0.15
     target_noise: Any = 0.2
     target_noise_clip: Any = 0.5
+    mb_policy_prob: Any = 0.5
+    """Model-based NAF with iLQG exploration: p, the probability that an episode follows the NAF
+    policy rather than the iLQG controller (Gu et al. 2016, Alg. 2); unused otherwise."""
 
     def as_arrays(self) -> HParams:
         return HParams(*(jnp.asarray(v, jnp.float32) for v in self))
@@ -337,3 +340,4 @@ def validate(cfg: Config, hp: HParams) -> None:
     bad("noise_theta", (values["noise_theta"] >= 0) & (values["noise_theta"] <= 1), "[0, 1]")
     bad("target_noise", values["target_noise"] >= 0, "[0, inf)")
     bad("target_noise_clip", values["target_noise_clip"] >= 0, "[0, inf)")
+    bad("mb_policy_prob", (values["mb_policy_prob"] >= 0) & (values["mb_policy_prob"] <= 1), "[0, 1]")

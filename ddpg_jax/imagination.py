@@ -71,8 +71,8 @@ models are compared on the same rollouts.
 
 Static vs traced: everything in `MBConfig` is static (shapes, loop lengths, switches; floats such as
 the ridge are compiled in). p, the probability of following the NAF policy instead of the iLQG
-controller in an episode, is traced when `HParams` has a field `mb_policy_prob` (proposed addition);
-until then it is `MBConfig.policy_prob`, a compiled-in constant. Likewise the NN's learning rate is
+controller in an episode, is the traced `HParams.mb_policy_prob`, so a sweep vmaps over it in one
+program (with p = 1 the controller is computed and never followed). The NN's learning rate is
 `HParams.mb_nn_lr` when that field exists (it is written into the Adam state at init, where it is a
 traced leaf), else `MBConfig.nn_lr`. The imagination noise scale is the traced `hp.noise_sigma`.
 """
@@ -94,6 +94,7 @@ from ddpg_jax.train import Trainer, _mean_update_metrics, _reduce_chunk, make_tr
 from ddpg_jax.types import Metrics, Transition
 
 ILQG_MODELS = ("fitted", "true")
+ILQG_COSTS = ("shaped", "reward")
 MODELS = ("tvlg", "nn")
 RUN_AXIS = "runs"
 """Axis name the host driver should give its vmap over runs (`_any_run`); the mesh axis is "runs" too."""
@@ -132,10 +133,13 @@ class MBConfig:
     ilqg_model: str = "fitted"
     """iLQG on the "fitted" model (`model`; the NN linearised by jacfwd), or on the "true" env.model
     (model-guided exploration)."""
-    policy_prob: float = 0.5
-    """p when `HParams` has no `mb_policy_prob`: an episode follows the NAF policy w.p. p."""
     ilqg_noise_scale: float = 1.0
     """c: the controller's action covariance is c · Q̃_uu⁻¹."""
+    ilqg_cost: str = "shaped"
+    """iLQG's stage cost: "shaped", the planner's cost for the task (`planner.SETTINGS`: −reward plus
+    the smooth shaping that tasks with an indicator reward need, e.g. reacher's finger-to-target
+    distance; −reward alone for a task without an entry), or "reward", −reward alone (zero gradient
+    wherever the reward is flat)."""
     model: str = "tvlg"
     """Dynamics for imagination and for iLQG on the "fitted" model: "tvlg" (refitted per batch of
     episodes) or "nn" (one global MLP trained online on all real transitions: the paper's -NN)."""
@@ -209,8 +213,8 @@ def validate_mb(cfg: Config, mbcfg: MBConfig, env: Any) -> None:
         raise ConfigError(f"imagination_capacity must be >= batch_size={cfg.batch_size}")
     if mbcfg.ilqg_model not in ILQG_MODELS:
         raise ConfigError(f"ilqg_model={mbcfg.ilqg_model!r}; choose one of {', '.join(ILQG_MODELS)}")
-    if not 0.0 <= mbcfg.policy_prob <= 1.0:
-        raise ConfigError(f"policy_prob={mbcfg.policy_prob}; must be in [0, 1]")
+    if mbcfg.ilqg_cost not in ILQG_COSTS:
+        raise ConfigError(f"ilqg_cost={mbcfg.ilqg_cost!r}; choose one of {', '.join(ILQG_COSTS)}")
     if mbcfg.tvlg_ridge < 0 or mbcfg.tvlg_prior_weight < 0 or mbcfg.ilqg_noise_scale < 0:
         raise ConfigError("tvlg_ridge, tvlg_prior_weight and ilqg_noise_scale must be >= 0")
     if mbcfg.model not in MODELS:
@@ -311,8 +315,8 @@ class MBTrainState(NamedTuple):
     mb: MBState
 
 
-def _policy_prob(hp: HParams, mbcfg: MBConfig) -> jax.Array:
-    return jnp.asarray(getattr(hp, "mb_policy_prob", mbcfg.policy_prob), jnp.float32)
+def _policy_prob(hp: HParams) -> jax.Array:
+    return jnp.asarray(hp.mb_policy_prob, jnp.float32)
 
 
 def _nn_lr(hp: HParams, mbcfg: MBConfig) -> jax.Array:
@@ -472,6 +476,13 @@ def make_train_mb(cfg: Config, mbcfg: MBConfig, env: Any) -> Trainer:
     def cost(x, u, t):
         return jnp.where(t == T, 0.0, -model.reward(x, jnp.clip(u, -1.0, 1.0)))
 
+    if mbcfg.ilqg_cost == "shaped" and mbcfg.ilqg_exploration:
+        from ddpg_jax import planner  # the planner's per-task cost over the whole episode (H = T)
+
+        settings = planner.settings_for(str(spec.name))
+        if settings != planner.PlanSettings():  # a task without an entry keeps −reward exactly
+            _, cost, _ = planner.task_problem(model, settings, T, spec.dt)
+
     def true_dynamics(x, u, t):
         return model.dynamics(x, u)
 
@@ -545,7 +556,7 @@ def make_train_mb(cfg: Config, mbcfg: MBConfig, env: Any) -> Trainer:
             U0 = jnp.clip(jnp.mean(Ue, axis=0), -1.0, 1.0)
             res = ilqg.ilqr(dyn, cost, x0, U0, max_iterations=1)
             ctrl = ilqg.tvlg_controller(res)
-            use_ilqg = ~jax.random.bernoulli(key, _policy_prob(hp, mbcfg), (E,))
+            use_ilqg = ~jax.random.bernoulli(key, _policy_prob(hp), (E,))
         return mb._replace(
             X_old=mb.X,
             U_old=mb.U,

@@ -18,8 +18,8 @@ cos θ ≥ cos 30°, reacher's "finger inside the target") the reward is an indi
 everywhere, so its gradient — all iLQR sees — is zero far from the target. Those tasks get a smooth
 `shape` (see `SHAPES` and the comments in `SETTINGS`).
 
-Public: `PlanSettings`, `SETTINGS`, `settings_for`, `plan_returns`, `random_returns`, `plan_anchors`,
-and the CLI pair `PlanArgs` / `cmd_plan` (`ddpg-jax plan`).
+Public: `PlanSettings`, `SETTINGS`, `settings_for`, `task_problem`, `plan_returns`, `random_returns`,
+`plan_anchors`, and the CLI pair `PlanArgs` / `cmd_plan` (`ddpg-jax plan`).
 """
 
 from __future__ import annotations
@@ -45,25 +45,31 @@ ANCHORS_FORMAT = "ddpg-jax/anchors/1"
 # x = [qpos, qvel, ...]) or of the observation, minimised where the task's reward is highest.
 
 
+def _swing_energy(x, angle: int, rate: int, omega2):
+    """E/ω² = θ̇²/(2ω²) + cos θ − 1 of a pole with θ = 0 upright: 0 on the upright homoclinic orbit, −2
+    hanging at rest. Its square as a cost makes a short-horizon planner pump energy into the swing."""
+    return 0.5 * x[rate] ** 2 / omega2 + jnp.cos(x[angle]) - 1.0
+
+
 def _pendulum_shape(model, x, omega2):
     # x = [θ, θ̇]; θ = 0 upright (reward 1 iff cos θ ≥ cos 30°), θ̈ = ω² sin θ + b u. A cosine cost alone
     # has a local minimum where the weak motor holds the pole part-way up over a 0.5 s horizon; the
-    # energy term E/ω² = θ̇²/(2ω²) + cos θ − 1 (0 on the upright homoclinic orbit, −2 hanging at rest)
-    # makes the planner pump, and the small cosine term then settles the pole on top.
-    energy = 0.5 * x[1] ** 2 / omega2 + jnp.cos(x[0]) - 1.0
-    return energy**2 + 0.2 * (1.0 - jnp.cos(x[0]))
+    # energy term makes the planner pump, and the small cosine term then settles the pole on top.
+    return _swing_energy(x, 0, 1, omega2) ** 2 + 0.2 * (1.0 - jnp.cos(x[0]))
 
 
-def _pendulum_omega2(model, dt) -> float:
-    """ω² = g/l_eff of the pendulum from one control step at θ = π/2 from rest (θ̇' ≈ ω² dt)."""
-    x = jnp.zeros((model.state_dim,), jnp.float32).at[0].set(jnp.pi / 2)
-    return float(model.dynamics(x, jnp.zeros((model.act_dim,)))[1]) / dt
+def _cartpole_shape(model, x, omega2):
+    # x = [cart, θ, cart velocity, θ̇]; θ = 0 upright. The reward is smooth, but over a 0.5 s horizon
+    # its gradient only rocks the pole near the bottom (measured: return 0 over 300 steps), so the
+    # pendulum's energy pumping is added, with cosine and centring terms to settle on top mid-track.
+    energy = _swing_energy(x, 1, 3, omega2)
+    return energy**2 + 0.2 * (1.0 - jnp.cos(x[1])) + 0.05 * x[0] ** 2
 
 
-def _cartpole_shape(model, x):
-    # x = [cart, θ, cart velocity, θ̇]; θ = 0 upright. The reward is smooth already; this only adds a
-    # cosine-distance term that keeps pulling from the hanging position, and a centring term.
-    return (1.0 - jnp.cos(x[1])) + 0.05 * x[0] ** 2
+def _omega2(model, dt, angle: int, rate: int) -> float:
+    """ω² = g/l_eff of a pole from one control step at θ = π/2 from rest (θ̇' ≈ ω² dt)."""
+    x = jnp.zeros((model.state_dim,), jnp.float32).at[angle].set(jnp.pi / 2)
+    return float(model.dynamics(x, jnp.zeros((model.act_dim,)))[rate]) / dt
 
 
 def _reacher_shape(model, x):
@@ -80,11 +86,13 @@ def _cheetah_shape(model, x):
 
 SHAPES: dict[str, Callable[[Any, jax.Array], jax.Array]] = {
     "none": lambda model, x: jnp.zeros((), x.dtype),
-    "pendulum": _pendulum_shape,  # needs ω²: bound in `_problem`
+    "pendulum": _pendulum_shape,  # these two need ω²: bound in `task_problem`
     "cartpole": _cartpole_shape,
     "reacher": _reacher_shape,
     "cheetah": _cheetah_shape,
 }
+
+POLES = {"pendulum": (0, 1), "cartpole": (1, 3)}  # shapes with a swing energy: (angle, rate) in x
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,21 +140,25 @@ SETTINGS: dict[str, PlanSettings] = {
         shape_weight=1.0,
         terminal_weight=5.0,
     ),
-    # reward = upright · centred · small control · small velocity, all smooth with margins: −reward
-    # alone has a gradient everywhere; a light cosine term helps the swing-up leave the bottom.
+    # reward = upright · centred · small control · small velocity, smooth with margins, but its gradient
+    # over 0.5 s does not swing the pole up: shaped like the pendulum (energy, cosine, centring), the
+    # reward left out of the cost as for the pendulum (it only adds compile time through the physics).
     "cartpole_swingup": PlanSettings(
         horizon_seconds=0.5,
         iterations_per_step=2,
-        initial_iterations=20,
+        initial_iterations=0,
+        initial_control=1.0,
+        reward_weight=0.0,
         shape="cartpole",
-        shape_weight=0.2,
-        terminal_weight=2.0,
+        shape_weight=1.0,
+        terminal_weight=5.0,
     ),
-    # reward = 1[finger within target radius]: flat → shaped by the finger-to-target distance.
+    # reward = 1[finger within target radius]: flat → shaped by the finger-to-target distance alone.
     "reacher_easy": PlanSettings(
         horizon_seconds=0.4,
         iterations_per_step=1,
         initial_iterations=20,
+        reward_weight=0.0,
         shape="reacher",
         shape_weight=1.0,
         terminal_weight=5.0,
@@ -175,13 +187,18 @@ def settings_for(name: str) -> PlanSettings:
 
 
 @functools.cache
-def _problem(model, settings: PlanSettings, H: int, dt: float):
-    """(dynamics, cost, plant) for `ilqg.mpc`, cached: the same function objects reuse the compile."""
+def task_problem(model, settings: PlanSettings, H: int, dt: float):
+    """(dynamics(x, u, t), cost(x, u, t), plant(x, u)) of task `settings` over a horizon of H steps.
+
+    The stage cost for t < H and the terminal cost at t ≥ H are those of the module docstring. Cached:
+    the same function objects reuse the compile. Used by the MPC planner and by model-based NAF's
+    iLQG exploration (`imagination.MBConfig.ilqg_cost`, with H the episode length).
+    """
     if settings.shape not in SHAPES:
         raise ConfigError(f"unknown shaped cost '{settings.shape}'; expected one of {sorted(SHAPES)}")
     shape = SHAPES[settings.shape]
-    if settings.shape == "pendulum":
-        shape = functools.partial(_pendulum_shape, omega2=_pendulum_omega2(model, dt))
+    if settings.shape in POLES:
+        shape = functools.partial(shape, omega2=_omega2(model, dt, *POLES[settings.shape]))
 
     def dynamics(x, u, t):
         del t
@@ -219,7 +236,7 @@ def _episode_fn(env, settings: PlanSettings, steps: int):
     """x0 [B, n] -> (returns [B], executed controls [B, steps, m]); pure and jittable."""
     model = env.model
     H = settings.horizon(env.spec.dt)
-    dynamics, cost, plant = _problem(model, settings, H, env.spec.dt)
+    dynamics, cost, plant = task_problem(model, settings, H, env.spec.dt)
 
     def run(x0):  # noqa: D401
         res = ilqg.mpc(

@@ -99,13 +99,14 @@ def first_non_finite(metrics: dict[str, Any]) -> str | None:
 
 
 def log_line(metrics: dict[str, Any], env_steps: int, sps: float, wall: float) -> dict[str, Any]:
-    """The metrics.jsonl object of one chunk, CleanRL-style keys; `wall` counts compile time too."""
+    """The metrics.jsonl object of one chunk, CleanRL-style keys (and model-based NAF's `mb/` counters);
+    `wall` counts compile time too."""
     line: dict[str, Any] = {"step": env_steps, "charts/SPS": sps, "charts/wall_seconds": wall}
     episodes = metrics.get("charts/episodes", 0.0)
     if episodes > 0:
         line["charts/episodic_return"] = metrics["charts/episodic_return_sum"] / episodes
     for k, v in metrics.items():
-        if k.startswith(("losses/", "eval/")) and k != "losses/actor_updated":
+        if k.startswith(("losses/", "eval/", "mb/")) and k != "losses/actor_updated":
             line[k] = v
     return line
 

@@ -71,6 +71,9 @@ class SweepArgs:
     """Hide the progress bar."""
     deterministic: bool = False
     """GPU: deterministic XLA reductions (--xla_gpu_deterministic_ops); slower."""
+    model_based: bool = False
+    """NAF with model-based acceleration (`imagination.MBConfig`): its keys go in --set, and in --grid
+    as static keys (each value its own compile)."""
 
 
 @dataclasses.dataclass
@@ -88,8 +91,14 @@ class ResumeArgs:
 # Planning ------------------------------------------------------------------------------------------
 
 
-def parse_grid(items: list[str], cfg: Config) -> tuple[dict[str, list[Any]], dict[str, list[Any]]]:
-    """Split `KEY=V1,V2` items into (static Config values, traced HParams values), type-checked."""
+def parse_grid(
+    items: list[str], cfg: Config, mbcfg: Any = None
+) -> tuple[dict[str, list[Any]], dict[str, list[Any]]]:
+    """Split `KEY=V1,V2` items into (static values, traced HParams values), type-checked.
+
+    Static keys are `Config` fields and, when `mbcfg` (an `imagination.MBConfig`) is given, its fields.
+    """
+    mb_keys = tuple(f.name for f in dataclasses.fields(mbcfg)) if mbcfg is not None else ()
     static: dict[str, list[Any]] = {}
     traced: dict[str, list[Any]] = {}
     for item in items:
@@ -109,8 +118,10 @@ def parse_grid(items: list[str], cfg: Config) -> tuple[dict[str, list[Any]], dic
             traced[key] = [_parse_value(key, v, 0.0) for v in values]
         elif key in CONFIG_KEYS:
             static[key] = [_parse_value(key, v, getattr(cfg, key)) for v in values]
+        elif key in mb_keys:
+            static[key] = [_parse_value(key, v, getattr(mbcfg, key)) for v in values]
         else:
-            allowed = ", ".join(sorted(CONFIG_KEYS + HPARAM_KEYS))
+            allowed = ", ".join(sorted(CONFIG_KEYS + HPARAM_KEYS + mb_keys))
             raise ConfigError(f"unknown grid key {key!r}; allowed: {allowed}")
     return static, traced
 
@@ -141,6 +152,12 @@ def bytes_per_run(cfg: Config, obs_dim: int, act_dim: int, episode_length: int) 
     # Activations of one update (batch × widest layer, a few copies) and the env states.
     work = 4 * cfg.batch_size * max(widths + cwidths) * 16 + 4 * cfg.num_envs * 4096
     return int(replay + params + work)
+
+
+def carry_bytes(trainer: Any, hp: HParams) -> int:
+    """Bytes of one run's carry (`trainer.init`'s output), from its abstract shapes; traces, never runs."""
+    abstract = jax.eval_shape(trainer.init, jax.random.key(0), hp)
+    return int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(abstract) if hasattr(x, "dtype")))
 
 
 def available_bytes(limit_gb: float | None) -> int:
@@ -180,39 +197,64 @@ def group_sizes(num_runs: int, per_run: int, available: int, devices: int) -> li
 # Running -------------------------------------------------------------------------------------------
 
 
+def _split_static(point: dict[str, Any], mbcfg: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(Config fields, MBConfig fields) of a static grid point."""
+    mb_keys = {f.name for f in dataclasses.fields(mbcfg)} if mbcfg is not None else set()
+    return {k: v for k, v in point.items() if k not in mb_keys}, {
+        k: v for k, v in point.items() if k in mb_keys
+    }
+
+
 def run_sweep(args: SweepArgs) -> dict[str, Any]:
-    from ddpg_jax.run import RunSpec, drive, make_env, prepare_dir, write_run_config
+    from ddpg_jax.run import RunSpec, build_trainer, drive, make_env, prepare_dir, write_run_config
 
     if args.seeds < 1:
         raise ConfigError(f"--seeds={args.seeds}; must be >= 1")
     base_cfg, base_hp = make_preset(args.preset, args.env, args.algo)
     sets = list(args.set) + ([f"total_steps={args.total_steps}"] if args.total_steps is not None else [])
+    base_mb = None
+    if args.model_based:
+        from ddpg_jax.imagination import MBConfig, apply_mb_overrides
+
+        base_mb, sets = apply_mb_overrides(MBConfig(), sets)
     base_cfg, base_hp = apply_overrides(base_cfg, base_hp, sets)
-    static, traced = parse_grid(args.grid, base_cfg)
+    static, traced = parse_grid(args.grid, base_cfg, base_mb)
+    if base_mb is None and any(k.startswith("mb_") for k in traced):
+        raise ConfigError(f"grid keys {sorted(k for k in traced if k.startswith('mb_'))} need --model-based")
     plan = []
     for s_point in combos(static):
-        cfg = dataclasses.replace(base_cfg, **s_point)
+        cfg_point, mb_point = _split_static(s_point, base_mb)
+        cfg = dataclasses.replace(base_cfg, **cfg_point)
+        mb = dataclasses.replace(base_mb, **mb_point).to_dict() if base_mb is not None else None
         points = []
         for t_point in combos(traced):
             hp = base_hp._replace(**t_point)
             validate(cfg, hp)
             points.append((t_point, hp))
-        plan.append((s_point, cfg, points))
+        plan.append((s_point, cfg, mb, points))
+    # Every program is built (and so validated) before the directory is touched or anything compiles.
+    built = []
+    for s_point, cfg, mb, points in plan:
+        env = make_env(cfg)
+        built.append((s_point, cfg, mb, points, env, build_trainer(cfg, env, mb)))
     out = prepare_dir(args.out, overwrite=args.overwrite)
     record = {"args": dataclasses.asdict(args), "groups": []}
     index = []
-    for s_point, cfg, points in plan:
-        env = make_env(cfg)
+    for s_point, cfg, mb, points, env, trainer in built:
         runs = []
         for t_point, hp in points:
             label = label_of({**s_point, **t_point})
             for seed in range(args.seeds):
                 spec = RunSpec(seed=seed, hp=hp, out=out / "runs" / label / f"seed_{seed}")
                 spec.out.mkdir(parents=True)
-                write_run_config(spec, cfg, {"sweep": {"label": label, "point": {**s_point, **t_point}}})
+                extra = {"sweep": {"label": label, "point": {**s_point, **t_point}}, "model_based": mb}
+                write_run_config(spec, cfg, extra)
                 runs.append(spec)
         episode_length = cfg.episode_length or env.spec.episode_length
         per_run = bytes_per_run(cfg, env.spec.obs_dim, env.spec.act_dim, episode_length)
+        if mb is not None:  # B, B_old, the model, R_f and the NN's data ring on top of the plain carry
+            hp0 = points[0][1]
+            per_run += carry_bytes(trainer, hp0) - carry_bytes(build_trainer(cfg, env), hp0)
         devices = len(jax.devices())
         sizes = group_sizes(len(runs), per_run, available_bytes(args.memory_limit_gb), devices)
         width = max(sizes)
@@ -232,7 +274,13 @@ def run_sweep(args: SweepArgs) -> dict[str, Any]:
             )
             write_json(out / "sweep.json", record)
             summaries, _ = drive(
-                cfg, env, members, out / "groups" / gid, progress=not args.no_progress, pad_to=width
+                cfg,
+                env,
+                members,
+                out / "groups" / gid,
+                progress=not args.no_progress,
+                pad_to=width,
+                trainer=trainer,
             )
             for r, s in zip(members, summaries, strict=True):
                 index.append(
@@ -287,7 +335,7 @@ def _extend(run_dir: Path, cfg: Config, total_steps: int) -> Config:
 
 
 def cmd_resume(args: ResumeArgs) -> int:
-    from ddpg_jax.run import RunSpec, drive, make_env, train_run
+    from ddpg_jax.run import RunSpec, build_trainer, drive, make_env, train_run
 
     root = Path(args.dir)
     if (root / "sweep.json").exists():
@@ -303,14 +351,16 @@ def cmd_resume(args: ResumeArgs) -> int:
             if not has_checkpoint(gdir):
                 raise ConfigError(f"{gdir} holds no checkpoint to resume from")
             validate(cfg, runs[0].hp)
+            env = make_env(cfg)
             drive(
                 cfg,
-                make_env(cfg),
+                env,
                 runs,
                 gdir,
                 resume=True,
                 progress=not args.no_progress,
                 pad_to=group["width"],
+                trainer=build_trainer(cfg, env, load_model_based(root / group["runs"][0])),
             )
         print(f"resumed sweep {root}")
         return 0

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import jax
 import jax.numpy as jnp
@@ -93,7 +94,6 @@ def short_run():
         imagination_episodes=24,
         imagination_capacity=4096,
         ilqg_exploration=True,
-        policy_prob=0.5,
     )
     trainer = make_train_mb(cfg, mbcfg, env)
     state = jax.jit(trainer.warmup)(jax.jit(trainer.init)(jax.random.key(0), HP), HP)
@@ -238,7 +238,6 @@ NN_CFG = MBConfig(
     imagination_capacity=4096,
     ilqg_exploration=True,
     ilqg_model="true",
-    policy_prob=0.5,
     ilqg_noise_scale=0.0,  # the controller's mean action: its transitions can be recognised exactly
 )
 
@@ -402,3 +401,76 @@ def test_resume_from_checkpoint_equals_uninterrupted(nn_run, tmp_path):
         np.testing.assert_array_equal(a, b)
     # The run record's options (config.json's "model_based") rebuild the same MBConfig.
     assert MBConfig(**json.loads(json.dumps(NN_CFG.to_dict()))) == NN_CFG
+
+
+# `ddpg-jax sweep --model-based`: seeds × a static grid over MBConfig keys, and resume -----------------
+
+T_SWEEP = 10
+SWEEP_SETS = [
+    "num_envs=8",
+    "batch_size=64",
+    "replay_capacity=4096",
+    f"warmup_steps={2 * 8 * T_SWEEP}",
+    "updates_per_step=1",
+    "actor_hidden=32,32",
+    "norm=none",
+    "noise=gaussian",
+    f"eval_every={2 * 8 * T_SWEEP}",
+    "eval_episodes=4",
+    f"total_steps={6 * 8 * T_SWEEP}",  # warmup and two chunks of two episode batches each
+    "imagination_steps=4",
+    "imagination_capacity=2048",
+    "ilqg_exploration=true",
+]
+
+
+def test_model_based_sweep_grid_over_static_and_traced_keys_and_resume(tmp_path, monkeypatch):
+    import ddpg_jax.run
+    from ddpg_jax import sweep
+
+    monkeypatch.setattr(ddpg_jax.run, "make_env", lambda cfg: linear_env(T_SWEEP))
+    args = sweep.SweepArgs(
+        env="linear",
+        algo="naf",
+        seeds=2,
+        model_based=True,
+        set=SWEEP_SETS,
+        grid=["imagination_steps=2,4", "mb_policy_prob=0.0,1.0"],
+        out=str(tmp_path / "s"),
+        no_progress=True,
+    )
+    result = sweep.run_sweep(args)
+    # imagination_steps is static (a compile per value), p is traced (vmapped with the seeds)
+    assert result["runs"] == 8 and result["groups"] == 2
+    record = json.loads((tmp_path / "s" / "sweep.json").read_text())
+    assert [len(g["runs"]) for g in record["groups"]] == [4, 4]
+    for entry in result["index"]:
+        run = tmp_path / "s" / entry["dir"]
+        config = json.loads((run / "config.json").read_text())
+        ell, p = config["model_based"]["imagination_steps"], config["hparams"]["mb_policy_prob"]
+        assert entry["label"] == f"imagination_steps={ell}_mb_policy_prob={p}"
+        last = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])
+        # I·l imagined minibatches for every I real ones once R_f holds a batch: K·l = 8·l rollout
+        # transitions per iteration fill 64 after ceil(8 / l) iterations.
+        assert last["mb/imagined_updates"] == ell * (last["mb/real_updates"] - math.ceil(8 / ell) + 1)
+        # iLQG drives every episode of the second chunk at p = 0 (the first learning batch follows the
+        # policy: warmup runs no iLQG) and none at p = 1.
+        assert last["mb/ilqg_fraction"] == (1.0 if p == 0.0 else 0.0)
+    # resume rebuilds the model-based programs from config.json and continues both groups
+    code = sweep.cmd_resume(
+        sweep.ResumeArgs(str(tmp_path / "s"), total_steps=8 * 8 * T_SWEEP, no_progress=True)
+    )
+    assert code == 0
+    for entry in result["index"]:
+        text = (tmp_path / "s" / entry["dir"] / "metrics.jsonl").read_text()
+        assert json.loads(text.splitlines()[-1])["step"] == 8 * 8 * T_SWEEP
+
+
+@pytest.mark.parametrize("grid", ["imagination_steps=2,4", "mb_policy_prob=0.0,1.0"])
+def test_model_based_keys_need_model_based(tmp_path, grid):
+    from ddpg_jax import sweep
+
+    args = sweep.SweepArgs(env="linear", algo="naf", grid=[grid], out=str(tmp_path / "s"))
+    with pytest.raises(ConfigError, match="imagination_steps|need --model-based"):
+        sweep.run_sweep(args)
+    assert not (tmp_path / "s").exists()
