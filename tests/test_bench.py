@@ -186,3 +186,36 @@ def test_driver_plans_figures_runs_each_and_survives_a_timeout(tmp_path, capsys,
     for name in ("kernel", "memory"):  # the JSON written before the timeout is kept
         assert rows_of(out / f"{name}.json")[1] == [{"tiny": True}]
         assert (out / f"{name}.log").read_text().startswith("fake figure")
+
+
+def test_naf_mb_tiny_runs_every_variant_and_plots(tmp_path, monkeypatch):
+    from test_imagination import linear_env
+
+    from experiments.bench import naf_mb
+
+    T = 10
+    monkeypatch.setattr(ddpg_jax.run, "make_env", lambda cfg: linear_env(T))
+    out, js, png = tmp_path / "mb", tmp_path / "mb.json", tmp_path / "mb.png"
+    argv = ["--tiny", "--tasks", "linear", "--episode-length", str(T), "--out", str(out)]
+    assert naf_mb.main([*argv, "--json", str(js), "--plot", str(png)]) == 0
+    rows = json.loads(js.read_text())["rows"]
+    assert sorted(r["variant"] for r in rows) == sorted(naf_mb.VARIANTS)
+    best = rows[0]["task_best"]
+    for r in rows:
+        assert r["task"] == "linear" and r["seeds"] == 2 and r["task_best"] == best
+        assert 0 <= r["reached"] <= 2 and len(r["per_seed"]) == 2
+        for seed in r["per_seed"]:
+            assert seed["best"] <= best and seed["episodes_to_95pct_own_best"] > 0
+    # every run reached its own best: the best variant's best seed reached the task best
+    assert max(r["reached"] for r in rows) >= 1
+    assert png.stat().st_size > 10_000
+    # the model-based runs recorded their options; the plain one none
+    for variant, (name, label) in naf_mb.VARIANTS.items():
+        record = json.loads((out / f"linear-{name}" / "runs" / label / "seed_0" / "config.json").read_text())
+        mb = record["model_based"]
+        assert (mb is None) == (variant == "naf")
+        if mb is not None:
+            assert mb["imagination_steps"] == 4 and mb["model"] == ("nn" if variant == "nn" else "tvlg")
+            assert mb["ilqg_exploration"] == (name == "tvlg")
+        p = {"imagination": 1.0, "ilqg50": 0.5, "ilqg100": 0.0}.get(variant, 0.5)
+        assert record["hparams"]["mb_policy_prob"] == p

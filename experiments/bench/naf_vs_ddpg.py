@@ -3,8 +3,9 @@
 For each task and algorithm, one `ddpg-jax sweep` of S seeds (one vmapped program, `fast` preset),
 run one after another in this process. Then, per task, "the best return" is the highest evaluation
 return any run of any algorithm reached, and for every run we record the first evaluation at which
-its return is within 5% of it (≥ 0.95 × best; "—" when never), in episodes (env steps / episode
-length, counting the episodes of all parallel envs) and in wall seconds from the start of compiling.
+its return is within 5% of it (≥ best − 0.05·|best|, i.e. 0.95 × best for a positive best; "—" when
+never), in episodes (env steps / episode length, counting the episodes of all parallel envs) and in
+wall seconds from the start of compiling.
 Each run's own best (the within-5%-of-its-own-best point, the paper's convergence-speed reading)
 is reported beside it.
 
@@ -43,32 +44,41 @@ def _curve(run_dir: Path) -> list[dict]:
     return [json.loads(t) for t in (run_dir / "metrics.jsonl").read_text().splitlines() if t.strip()]
 
 
+def within(best: float, fraction: float = 0.05) -> float:
+    """The return that counts as within `fraction` of `best`: best − fraction·|best|."""
+    return best - fraction * abs(best)
+
+
 def first_within(curve: list[dict], target: float) -> dict | None:
     """The first log line whose evaluation return is ≥ target, else None."""
     return next((x for x in curve if x.get("eval/episodic_return", -1e30) >= target), None)
 
 
-def analyse(out: Path, episode_length: int = 1000) -> list[dict]:
-    """One row per (task, algo) from the sweep directories `out/<task>-<algo>`."""
+def analyse(out: Path, episode_length: int = 1000, group=None, column: str = "algo") -> list[dict]:
+    """One row per (task, group) from the sweep directories in `out`.
+
+    `group(sweep_dir, index_entry)` names a run's group (default: its algo); rows carry it as `column`.
+    """
     sweeps = sorted(p for p in out.iterdir() if (p / "index.json").exists())
     runs: dict[tuple[str, str], list[tuple[int, list[dict], dict]]] = {}
     for sweep_dir in sweeps:
         for entry in json.loads((sweep_dir / "index.json").read_text()):
             s = entry["summary"]
             curve = _curve(sweep_dir / entry["dir"])
-            runs.setdefault((s["env"], s["algo"]), []).append((entry["seed"], curve, s))
+            name = s["algo"] if group is None else group(sweep_dir, entry)
+            runs.setdefault((s["env"], name), []).append((entry["seed"], curve, s))
     rows = []
     for task in sorted({t for t, _ in runs}):
         best = max(
             x["eval/episodic_return"] for (t, _), rs in runs.items() if t == task for _, c, _ in rs for x in c
         )
-        for (t, algo), rs in sorted(runs.items()):
+        for (t, name), rs in sorted(runs.items()):
             if t != task:
                 continue
             per_seed = []
             for seed, curve, summary in sorted(rs, key=lambda r: r[0]):
                 own = max(x["eval/episodic_return"] for x in curve)
-                hit, hit_own = first_within(curve, 0.95 * best), first_within(curve, 0.95 * own)
+                hit, hit_own = first_within(curve, within(best)), first_within(curve, within(own))
                 per_seed.append(
                     {
                         "seed": seed,
@@ -85,7 +95,7 @@ def analyse(out: Path, episode_length: int = 1000) -> list[dict]:
             rows.append(
                 {
                     "task": task,
-                    "algo": algo,
+                    column: name,
                     "seeds": len(per_seed),
                     "task_best": best,
                     "reached": len(reached),
@@ -102,10 +112,10 @@ def analyse(out: Path, episode_length: int = 1000) -> list[dict]:
     return rows
 
 
-def table(rows: list[dict]) -> str:
+def table(rows: list[dict], column: str = "algo") -> str:
     fmt = lambda v: "—" if v is None else f"{v:.0f}"
     lines = [
-        "| task | algo | seeds | within 5% of task best (reached) | median episodes to it | "
+        f"| task | {column} | seeds | within 5% of task best (reached) | median episodes to it | "
         "median episodes to 95% of own best | median best / final | sweep wall s |",
         "|---|---|---:|---:|---:|---:|---|---:|",
     ]
@@ -115,7 +125,7 @@ def table(rows: list[dict]) -> str:
         to_own = fmt(r["median_episodes_to_95pct_own_best"])
         returns = f"{r['median_best']:.0f} / {r['median_final']:.0f}"
         lines.append(
-            f"| {r['task']} | {r['algo']} | {r['seeds']} | {reached} | {to_task} | {to_own} | {returns}"
+            f"| {r['task']} | {r[column]} | {r['seeds']} | {reached} | {to_task} | {to_own} | {returns}"
             f" | {r['sweep_wall_s']:.0f} |"
         )
     return "\n".join(lines)
