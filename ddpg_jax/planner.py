@@ -61,9 +61,13 @@ def _pendulum_shape(model, x, omega2):
 def _cartpole_shape(model, x, omega2):
     # x = [cart, θ, cart velocity, θ̇]; θ = 0 upright. The reward is smooth, but over a 0.5 s horizon
     # its gradient only rocks the pole near the bottom (measured: return 0 over 300 steps), so the
-    # pendulum's energy pumping is added, with cosine and centring terms to settle on top mid-track.
+    # pendulum's energy pumping is added, with cosine, centring and damping terms to settle on top
+    # mid-track. Measured on 2 episodes (CPU, weights of 1 − cos θ, x², ẋ², θ̇²): (0.2, 0.05, 0, 0)
+    # over 0.5 s: 405 — the pole keeps circling; (1, 0.05, 0.02, 0) over 0.6 s: 605; (1, 0.05,
+    # 0.02, 0.005), 3 iterations: 640 — up by step 200, then the cart drifts to the rail's end and the
+    # pole falls; (1, 0.5, 0.05, 0.005): 848 and 723 — up by step 200 and held.
     energy = _swing_energy(x, 1, 3, omega2)
-    return energy**2 + 0.2 * (1.0 - jnp.cos(x[1])) + 0.05 * x[0] ** 2
+    return energy**2 + (1.0 - jnp.cos(x[1])) + 0.5 * x[0] ** 2 + 0.05 * x[2] ** 2 + 0.005 * x[3] ** 2
 
 
 def _omega2(model, dt, angle: int, rate: int) -> float:
@@ -144,8 +148,8 @@ SETTINGS: dict[str, PlanSettings] = {
     # over 0.5 s does not swing the pole up: shaped like the pendulum (energy, cosine, centring), the
     # reward left out of the cost as for the pendulum (it only adds compile time through the physics).
     "cartpole_swingup": PlanSettings(
-        horizon_seconds=0.5,
-        iterations_per_step=2,
+        horizon_seconds=0.6,
+        iterations_per_step=3,
         initial_iterations=0,
         initial_control=1.0,
         reward_weight=0.0,
