@@ -34,7 +34,7 @@ import json
 import sys
 from pathlib import Path
 
-from experiments.bench.naf_vs_ddpg import analyse, table, within
+from experiments.bench.naf_vs_ddpg import _entries, analyse, table, within
 
 # sweep name -> (its --set items, its --grid items)
 SWEEPS: dict[str, tuple[list[str], list[str]]] = {
@@ -108,11 +108,13 @@ def plot(out: Path, rows: list[dict], path: Path, episode_length: int) -> None:
         for r in (r for r in rows if r["task"] == task):
             curves = []
             sweep_dir = out / f"{task}-{VARIANTS[r['variant']][0]}"
-            for entry in json.loads((sweep_dir / "index.json").read_text()):
+            for entry in _entries(sweep_dir):
                 if variant_of(sweep_dir, entry) != r["variant"]:
                     continue
                 lines = (sweep_dir / entry["dir"] / "metrics.jsonl").read_text()
                 curve = [json.loads(t) for t in lines.splitlines() if t.strip()]
+                if not curve:
+                    continue
                 curves.append([(x["step"] / episode_length, x["eval/episodic_return"]) for x in curve])
             n = min(len(c) for c in curves)
             x = np.array([p[0] for p in curves[0][:n]])
@@ -166,7 +168,13 @@ def main(argv=None) -> int:
     print(table(rows, column="variant"))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"settings": shared_sets(args), "rows": rows}, indent=1))
+        # what each sweep was run with, from its own record (so also right under --analyse)
+        sweeps = {
+            d.name: json.loads((d / "sweep.json").read_text())["args"]
+            for d in sorted(out.iterdir())
+            if (d / "sweep.json").exists()
+        }
+        args.json.write_text(json.dumps({"sweeps": sweeps, "rows": rows}, indent=1))
     if args.plot:
         plot(out, rows, args.plot, args.episode_length)
     return 0

@@ -54,17 +54,35 @@ def first_within(curve: list[dict], target: float) -> dict | None:
     return next((x for x in curve if x.get("eval/episodic_return", -1e30) >= target), None)
 
 
+def _entries(sweep_dir: Path) -> list[dict]:
+    """index.json's entries; for a sweep stopped before it wrote them, the same from sweep.json and
+    each run's config.json (its summary then has no timings)."""
+    if (sweep_dir / "index.json").exists():
+        return json.loads((sweep_dir / "index.json").read_text())
+    entries = []
+    for group in json.loads((sweep_dir / "sweep.json").read_text())["groups"]:
+        for rel in group["runs"]:
+            record = json.loads((sweep_dir / rel / "config.json").read_text())
+            cfg = record["config"]
+            label = record.get("sweep", {}).get("label", "base")
+            summary = {"env": cfg["env"], "algo": cfg["algo"], "compile_seconds": None, "train_seconds": None}
+            entries.append({"label": label, "seed": record["seed"], "dir": rel, "summary": summary})
+    return entries
+
+
 def analyse(out: Path, episode_length: int = 1000, group=None, column: str = "algo") -> list[dict]:
     """One row per (task, group) from the sweep directories in `out`.
 
     `group(sweep_dir, index_entry)` names a run's group (default: its algo); rows carry it as `column`.
     """
-    sweeps = sorted(p for p in out.iterdir() if (p / "index.json").exists())
+    sweeps = sorted(p for p in out.iterdir() if (p / "sweep.json").exists())
     runs: dict[tuple[str, str], list[tuple[int, list[dict], dict]]] = {}
     for sweep_dir in sweeps:
-        for entry in json.loads((sweep_dir / "index.json").read_text()):
+        for entry in _entries(sweep_dir):
             s = entry["summary"]
             curve = _curve(sweep_dir / entry["dir"])
+            if not curve:
+                continue
             name = s["algo"] if group is None else group(sweep_dir, entry)
             runs.setdefault((s["env"], name), []).append((entry["seed"], curve, s))
     rows = []
@@ -105,7 +123,10 @@ def analyse(out: Path, episode_length: int = 1000, group=None, column: str = "al
                     ),
                     "median_best": statistics.median(r["best"] for r in per_seed),
                     "median_final": statistics.median(r["final"] for r in per_seed),
-                    "sweep_wall_s": per_seed[0]["compile_s"] + per_seed[0]["train_s"],
+                    "sweep_wall_s": None
+                    if per_seed[0]["compile_s"] is None
+                    else per_seed[0]["compile_s"] + per_seed[0]["train_s"],
+                    "episodes_run": min(c[-1]["step"] for _, c, _ in rs) / episode_length,
                     "per_seed": per_seed,
                 }
             )
@@ -126,7 +147,7 @@ def table(rows: list[dict], column: str = "algo") -> str:
         returns = f"{r['median_best']:.0f} / {r['median_final']:.0f}"
         lines.append(
             f"| {r['task']} | {r[column]} | {r['seeds']} | {reached} | {to_task} | {to_own} | {returns}"
-            f" | {r['sweep_wall_s']:.0f} |"
+            f" | {fmt(r['sweep_wall_s'])} |"
         )
     return "\n".join(lines)
 
