@@ -168,11 +168,14 @@ SETTINGS: dict[str, PlanSettings] = {
         terminal_weight=5.0,
         control_weight=0.01,
     ),
-    # reward = linear ramp in forward speed on [0, 10], flat outside: shaped by −speed (and −reward).
+    # reward = linear ramp in forward speed on [0, 10], flat outside: shaped by −(root forward velocity),
+    # which is the torso's speed up to the centre-of-mass offset; the reward itself is left out of the
+    # cost (its speed sensor would put the physics' kinematics in the cost's Hessian).
     "cheetah_run": PlanSettings(
         horizon_seconds=0.3,
         iterations_per_step=1,
         initial_iterations=10,
+        reward_weight=0.0,
         shape="cheetah",
         shape_weight=0.1,
         terminal_weight=0.5,

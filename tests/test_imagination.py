@@ -204,6 +204,12 @@ def test_refuses_terminating_and_misconfigured():
         make_train_mb(cfg, MBConfig(model="nn", nn_capacity=32), env)
     with pytest.raises(ConfigError, match="nn_width=0"):
         make_train_mb(cfg, MBConfig(model="nn", nn_width=0), env)
+    with pytest.raises(ConfigError, match="ilqg_cost='quadratic'"):
+        make_train_mb(cfg, MBConfig(ilqg_cost="quadratic"), env)
+    from ddpg_jax.config import validate
+
+    with pytest.raises(ConfigError, match=r"mb_policy_prob=1.5; must be in \[0, 1\]"):
+        validate(cfg, HP._replace(mb_policy_prob=1.5))
 
 
 def test_imagination_learns_at_least_as_fast_per_episode():
