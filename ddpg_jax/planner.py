@@ -158,6 +158,10 @@ SETTINGS: dict[str, PlanSettings] = {
         terminal_weight=5.0,
     ),
     # reward = 1[finger within target radius]: flat → shaped by the finger-to-target distance alone.
+    # The weakest of the four planners: over 8 episodes (CPU) 536 ± 316, two episodes ≥ 975 and the
+    # rest reaching the target late or leaving it. Tried and worse or no better on 8 other episodes:
+    # 0.6 s with 2 iterations and w_u 0.001 (319; with 0.01·|q̇|² shaping 130), squared distance ×10
+    # (506; with 0.01·|q̇|² 284).
     "reacher_easy": PlanSettings(
         horizon_seconds=0.4,
         iterations_per_step=1,
