@@ -168,8 +168,13 @@ def build_trainer(cfg: Config, env: Any, mb: dict[str, Any] | None = None):
 
     if mb is None:
         return make_train(cfg, env)
-    from ddpg_jax.imagination import MBConfig, make_train_mb, validate_mb
+    from ddpg_jax.imagination import MB_KEYS, MBConfig, make_train_mb, validate_mb
 
+    unknown = sorted(set(mb) - set(MB_KEYS))
+    if unknown:  # e.g. a run recorded before `policy_prob` became the traced HParams.mb_policy_prob
+        raise ConfigError(
+            f"model-based options {unknown} are not MBConfig fields (known: {', '.join(MB_KEYS)})"
+        )
     mbcfg = MBConfig(**mb)
     validate_mb(cfg, mbcfg, env)
     return make_train_mb(cfg, mbcfg, env)

@@ -207,6 +207,10 @@ def test_refuses_terminating_and_misconfigured():
     with pytest.raises(ConfigError, match="ilqg_cost='quadratic'"):
         make_train_mb(cfg, MBConfig(ilqg_cost="quadratic"), env)
     from ddpg_jax.config import validate
+    from ddpg_jax.run import build_trainer
+
+    with pytest.raises(ConfigError, match=r"model-based options \['policy_prob'\] are not MBConfig fields"):
+        build_trainer(cfg, env, {**MBConfig().to_dict(), "policy_prob": 0.5})
 
     with pytest.raises(ConfigError, match=r"mb_policy_prob=1.5; must be in \[0, 1\]"):
         validate(cfg, HP._replace(mb_policy_prob=1.5))
