@@ -136,9 +136,9 @@ class MBConfig:
     ilqg_noise_scale: float = 1.0
     """c: the controller's action covariance is c · Q̃_uu⁻¹."""
     ilqg_cost: str = "shaped"
-    """iLQG's stage cost: "shaped", the planner's cost for the task (`planner.SETTINGS`: −reward plus
-    the smooth shaping that tasks with an indicator reward need, e.g. reacher's finger-to-target
-    distance; −reward alone for a task without an entry), or "reward", −reward alone (zero gradient
+    """iLQG's cost: "shaped", the planner's cost for the task over the episode (`planner.SETTINGS`: a
+    smooth shaping such as reacher's finger-to-target distance, plus −reward where its weight is
+    nonzero; −reward alone for a task without an entry), or "reward", −reward alone (zero gradient
     wherever the reward is flat)."""
     model: str = "tvlg"
     """Dynamics for imagination and for iLQG on the "fitted" model: "tvlg" (refitted per batch of
