@@ -31,17 +31,10 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from experiments.bench.common import Rows
+from experiments.bench.common import TINY_RUN, Rows
 
 TARGETS = {"cold": 30.0, "warm": 5.0}
-TINY_SETS = [
-    "num_envs=4",
-    "batch_size=32",
-    "eval_every=128",
-    "warmup_steps=64",
-    "replay_capacity=4096",
-    "eval_episodes=2",
-    "episode_length=50",
+TINY_SETS = [f"{k}={v}" for k, v in TINY_RUN.items() if k != "total_steps"] + [
     "actor_hidden=32,32",
     "critic_hidden=32,32",
     "updates_per_step=1",

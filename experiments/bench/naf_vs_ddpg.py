@@ -168,16 +168,10 @@ def main(argv=None) -> int:
     if args.analyse is None:
         extra = []
         if args.tiny:
-            episode_length = 50
-            extra = [
-                "num_envs=4",
-                "batch_size=32",
-                "eval_every=128",
-                "warmup_steps=64",
-                "replay_capacity=4096",
-                "eval_episodes=2",
-                f"episode_length={episode_length}",
-            ]
+            from experiments.bench.common import TINY_RUN
+
+            episode_length = TINY_RUN["episode_length"]
+            extra = [f"{k}={v}" for k, v in TINY_RUN.items() if k != "total_steps"]
             args.total_steps, args.seeds = 384, 2
         run_sweeps(args.tasks.split(","), args.algos.split(","), args.seeds, args.total_steps, out, extra)
     rows = analyse(out, episode_length)

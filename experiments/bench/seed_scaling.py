@@ -15,6 +15,8 @@ from pathlib import Path
 
 import jax
 
+from experiments.bench.common import Rows
+
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -55,7 +57,8 @@ def main(argv=None) -> int:
             if k in ("num_envs", "updates_per_step", "batch_size", "total_steps", "replay_capacity")
         },
     }
-    rows = []
+    out = Rows(args.json, meta)
+    rows = out.rows
     for count in (int(s) for s in args.seeds.split(",")):
         with tempfile.TemporaryDirectory() as tmp:
             runs = [RunSpec(seed=s, hp=hp, out=Path(tmp) / f"seed_{s}") for s in range(count)]
@@ -75,11 +78,7 @@ def main(argv=None) -> int:
         if rows:
             row["wall_ratio_to_1"] = row["train_s"] / rows[0]["train_s"]
             row["aggregate_ratio_to_1"] = row["aggregate_steps_per_s"] / rows[0]["aggregate_steps_per_s"]
-        rows.append(row)
-        print(json.dumps(row), flush=True)
-        if args.json:
-            args.json.parent.mkdir(parents=True, exist_ok=True)
-            args.json.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+        out.emit(row)
     print(json.dumps(meta))
     return 0
 
