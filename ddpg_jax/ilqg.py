@@ -569,8 +569,14 @@ def _solve(
     regularization,
     qp_iterations,
     final_backward,
+    limit=None,
 ) -> ILQRResult:
-    """`ilqr` on checked arguments (x0 [n], U0 [T, m] of one float dtype; bounds None or arrays)."""
+    """`ilqr` on checked arguments (x0 [n], U0 [T, m] of one float dtype; bounds None or arrays).
+
+    `limit` (a traced int ≤ max_iterations, default max_iterations) stops after that many iterations;
+    the static max_iterations sizes the history. MPC uses it to run its first, longer solve through
+    the same compiled solve as the per-step ones.
+    """
     dtype = x0.dtype
     T, m = U0.shape
     n = x0.shape[0]
@@ -610,7 +616,12 @@ def _solve(
     d = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(lin, X, U))
     nan = jnp.full((max_iterations + 1,), jnp.nan, dtype)
     history = History(nan.at[0].set(J), nan.at[0].set(opts.mu_init), nan.at[0].set(0.0))
-    first_reason = Reason.RUNNING if max_iterations > 0 else Reason.MAX_ITERATIONS
+    if limit is None:
+        limit = max_iterations
+        first_reason = Reason.RUNNING if max_iterations > 0 else Reason.MAX_ITERATIONS
+    else:
+        limit = jnp.minimum(jnp.asarray(limit, jnp.int32), max_iterations)
+        first_reason = jnp.where(limit > 0, Reason.RUNNING, Reason.MAX_ITERATIONS)
     init = _Carry(
         X,
         U,
@@ -621,7 +632,7 @@ def _solve(
         opts.mu_init,
         opts.delta_init,
         jnp.int32(0),
-        jnp.int32(first_reason),
+        jnp.asarray(first_reason, jnp.int32),
         history,
     )
 
@@ -653,7 +664,7 @@ def _solve(
         cost_done = jnp.where(accepted, actual[j] < tol, stepped & (expected[0] < tol))
         it = c.it + 1
         reason = jnp.select(
-            [~bw.ok, grad_done, cost_done, new_mu > mu_max, it >= max_iterations],
+            [~bw.ok, grad_done, cost_done, new_mu > mu_max, it >= limit],
             [Reason.MU_MAX, Reason.GRADIENT, Reason.COST_CHANGE, Reason.MU_MAX, Reason.MAX_ITERATIONS],
             Reason.RUNNING,
         ).astype(jnp.int32)
@@ -906,23 +917,26 @@ def _mpc(
         final_backward=False,
     )
     dtype = x0.dtype
+    # One compiled solve serves the first solve (`initial_iterations` from U, before any control) and
+    # the per-step ones: the first is step −1 of the scan, which applies no control and keeps its plan
+    # unshifted. Two call sites would put every copy of the dynamics (rollout, linearisation, line
+    # search) into the program twice, which for MJX physics is most of the compile time.
+    first = 1 if initial_iterations > 0 else 0
+    most = max(initial_iterations, iterations_per_step)
 
-    def solve_from(x, U, mu, delta, iterations):
-        res = solve(x, U, opts=opts._replace(mu_init=mu, delta_init=delta), max_iterations=iterations)
-        failed = res.reason == Reason.MU_MAX  # start the next solve afresh
-        return res, jnp.where(failed, opts.mu_init, res.mu), jnp.where(failed, opts.delta_init, res.delta)
-
-    mu, delta = opts.mu_init, opts.delta_init
-    if initial_iterations > 0:
-        res, mu, delta = solve_from(x0, U, mu, delta, initial_iterations)
-        U = res.U
-
-    def step(carry, _):
+    def step(carry, i):
         x, U, mu, delta = carry
-        res, mu, delta = solve_from(x, U, mu, delta, iterations_per_step)
+        warm = i < 0  # the first solve
+        iterations = jnp.where(warm, initial_iterations, iterations_per_step)
+        res = solve(
+            x, U, opts=opts._replace(mu_init=mu, delta_init=delta), max_iterations=most, limit=iterations
+        )
+        failed = res.reason == Reason.MU_MAX  # start the next solve afresh
+        mu, delta = jnp.where(failed, opts.mu_init, res.mu), jnp.where(failed, opts.delta_init, res.delta)
         u = res.U[0]
         fill = res.U[-1:] if shift_fill == "last" else jnp.zeros_like(res.U[-1:])
-        x_next = jnp.asarray(plant(x, u), dtype)
+        x_next = jnp.where(warm, x, jnp.asarray(plant(x, u), dtype))
+        U_next = jnp.where(warm, res.U, jnp.concatenate([res.U[1:], fill]))
         out = (
             x,
             u,
@@ -932,7 +946,9 @@ def _mpc(
             res.iterations,
             res.reason,
         )
-        return (x_next, jnp.concatenate([res.U[1:], fill]), mu, delta), out
+        return (x_next, U_next, mu, delta), out
 
-    (xT, plan, _, _), (X, U, c, pc, mus, its, reasons) = lax.scan(step, (x0, U, mu, delta), None, steps)
+    init = (x0, U, opts.mu_init, opts.delta_init)
+    (xT, plan, _, _), outs = lax.scan(step, init, jnp.arange(-first, steps, dtype=jnp.int32))
+    X, U, c, pc, mus, its, reasons = (o[first:] for o in outs)
     return MPCResult(jnp.concatenate([X, xT[None]]), U, c, pc, mus, its, reasons, plan)

@@ -288,10 +288,16 @@ def plan_returns(
     return _plan(env, episodes, key, settings, steps)[0]
 
 
+@functools.cache
+def _init_fn(model):
+    """keys [B] -> initial states [B, n], compiled once per model (op by op, MJX's init is slow)."""
+    return jax.jit(jax.vmap(model.init))
+
+
 def _plan(env, episodes, key, settings, steps):
     settings = settings_for(env.spec.name) if settings is None else settings
     steps = _check(env, episodes, steps)
-    x0 = jax.vmap(env.model.init)(jax.random.split(key, episodes))
+    x0 = _init_fn(env.model)(jax.random.split(key, episodes))
     t0 = time.perf_counter()
     compiled = _compiled(env, settings, steps, x0.shape, x0.dtype)
     compile_s = time.perf_counter() - t0  # 0 when this (task, settings, steps, batch) ran before

@@ -219,3 +219,44 @@ def test_naf_mb_tiny_runs_every_variant_and_plots(tmp_path, monkeypatch):
             assert mb["ilqg_exploration"] == (name == "tvlg")
         p = {"imagination": 1.0, "ilqg50": 0.5, "ilqg100": 0.0}.get(variant, 0.5)
         assert record["hparams"]["mb_policy_prob"] == p
+
+
+def test_planner_bench_rows_and_anchors_match_the_planner(tmp_path, monkeypatch):
+    """The planner figure on a linear-quadratic task (seconds on a CPU): its returns are the planner's
+    own, better than random, its timings consistent, and its anchors what `score` reads."""
+    import jax
+    import numpy as np
+    from test_imagination import linear_env
+
+    import envs
+    from ddpg_jax import planner, score
+    from experiments.bench import planner as planner_bench
+
+    T = 12
+    env = linear_env(T)
+    monkeypatch.setattr(envs, "make", lambda name: env)
+    js, anchors = tmp_path / "planner.json", tmp_path / "anchors"
+    argv = [
+        "--tasks",
+        "linear",
+        "--episodes",
+        "3",
+        "--random-episodes",
+        "20",
+        "--repeats",
+        "2",
+        "--lock",
+        str(tmp_path / "lock"),
+    ]
+    assert planner_bench.main([*argv, "--json", str(js), "--anchors", str(anchors)]) == 0
+    (row,) = json.loads(js.read_text())["rows"]
+    plan_key, _ = jax.random.split(jax.random.key(0))
+    expected = planner.plan_returns(env, 3, plan_key)
+    np.testing.assert_array_equal(row["returns"], expected)
+    assert row["planner_mean"] == pytest.approx(float(np.mean(expected)), rel=1e-12)
+    assert row["planner_mean"] > row["random_mean"] + 3 * row["random_std"] / np.sqrt(20)
+    assert len(row["run_s_all"]) == 2 and row["run_s"] == pytest.approx(float(np.median(row["run_s_all"])))
+    assert row["ms_per_control_step"] == pytest.approx(row["run_s"] / T * 1e3)
+    assert row["episodes_per_s"] == pytest.approx(3 / row["run_s"]) and row["compile_s"] > 0
+    loaded = score.load_anchors([anchors])["linear"]
+    assert loaded["planner"]["mean"] == row["planner_mean"] and loaded["random"]["mean"] == row["random_mean"]

@@ -11,6 +11,7 @@ Figures (issue #8 numbers in brackets where the issue gives one):
   rejax_td3  [5] peers: rejax TD3 vs our TD3, env-steps/s on brax/halfcheetah
   compile    [7] compile_time: cold and warm start of `ddpg-jax train`
   memory     [8] memory: replay bytes per transition, seeds that fit on the card
+  planner    planner (issue #6): iLQG MPC return and ms per control step on the four tasks
 
 Each figure runs as `python -m experiments.bench.<module> ... --json OUT_DIR/<figure>.json` in a fresh
 process (its own JAX, its own GPU memory, its own compilation-cache setting), its output copied to
@@ -43,9 +44,10 @@ FIGURES = {
     "rejax_td3": ("experiments.bench.peers", ["--figures", "rejax_td3,ours_td3"]),
     "compile": ("experiments.bench.compile_time", []),
     "memory": ("experiments.bench.memory", []),
+    "planner": ("experiments.bench.planner", []),
 }
 ISSUE_NUMBERS = {"3": "kernel", "4": "sac_score", "5": "rejax_td3", "7": "compile", "8": "memory"}
-DEFAULT = "physics,chunk,seeds,kernel,sac_score,rejax_td3,compile,memory"
+DEFAULT = "physics,chunk,seeds,kernel,sac_score,rejax_td3,compile,memory,planner"
 TAKES_OUT = {"physics", "chunk", "score", "sac_score", "rejax_td3"}  # run directories for --out
 TAKES_TINY = set(FIGURES)
 
