@@ -795,7 +795,9 @@ def mpc(
     The plan is shifted by one step and its last control repeated (`shift_fill="last"`) or zeroed
     ("zero"); μ and Δ carry over between solves (back to `mu_init`, 1 after a solve that ended in
     MU_MAX). The episode is one `lax.scan` over control steps; a batch of initial states is `vmap`ped
-    over (each episode equals its solo run). Compiled once per (functions, shapes, static options).
+    over (each episode equals its solo run). Compiled once per (functions, shapes, static options);
+    the first solve and the per-step ones share one compiled solve (the scan's step −1), so the
+    program holds the dynamics three times (rollout, linearisation, line search) plus the plant.
 
     Args:
       dynamics, cost: the model and cost as for `ilqr`; `t` is the time within the horizon.
