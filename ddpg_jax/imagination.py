@@ -32,7 +32,7 @@ One loop iteration (one vectorised env step, E env steps) is
              statistics ← those of D; B_old ← B; one iLQG iteration (`ilqg.ilqr(max_iterations=1)`)
              on the model (`ilqg_model="fitted"`) or on env.model (`ilqg_model="true"`, the paper's
              "model-guided exploration") → controller, and a fresh draw of which envs follow it
-             next episode.
+             next episode (none when the iLQG step left non-finite gains: see `mb/controller_finite`).
 
 iLQG with the NN model: `ilqg.ilqr` linearises whatever dynamics it is given with `jax.jacfwd` along
 its nominal trajectory, so on the NN it plans on the NN's local linearisation F_t = ∂f/∂[x; u] at
@@ -432,6 +432,11 @@ def _any_run(pred: jax.Array) -> jax.Array:
 # Trainer ----------------------------------------------------------------------------------------------
 
 
+def _finite(tree) -> jax.Array:
+    """[] bool: every leaf of `tree` is finite."""
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(tree)]))
+
+
 def make_train_mb(cfg: Config, mbcfg: MBConfig, env: Any) -> Trainer:
     """Build the model-based NAF training functions (same `Trainer` surface as `train.make_train`).
 
@@ -556,7 +561,10 @@ def make_train_mb(cfg: Config, mbcfg: MBConfig, env: Any) -> Trainer:
             U0 = jnp.clip(jnp.mean(Ue, axis=0), -1.0, 1.0)
             res = ilqg.ilqr(dyn, cost, x0, U0, max_iterations=1)
             ctrl = ilqg.tvlg_controller(res)
-            use_ilqg = ~jax.random.bernoulli(key, _policy_prob(hp), (E,))
+            # A backward pass that found no positive-definite Q̃_uu up to μ_max (e.g. a fitted model
+            # whose controls barely act, under a cost concave in u) leaves NaN gains: nobody
+            # follows such a controller; this batch of episodes is the policy's.
+            use_ilqg = ~jax.random.bernoulli(key, _policy_prob(hp), (E,)) & _finite(ctrl)
         return mb._replace(
             X_old=mb.X,
             U_old=mb.U,
@@ -681,9 +689,11 @@ def make_train_mb(cfg: Config, mbcfg: MBConfig, env: Any) -> Trainer:
                 jax.random.split(act_key, E),
                 mbcfg.ilqg_noise_scale,
             )
-            follow = mb.use_ilqg & mb.have_model
+            # (and never a non-finite action: a NaN in the physics would end every episode at once)
+            follow = mb.use_ilqg & mb.have_model & jnp.all(jnp.isfinite(a_ctrl), axis=-1)
             action = jnp.where(follow[:, None], jnp.clip(a_ctrl, -1.0, 1.0), action)
             stats["mb/ilqg_fraction"] = jnp.mean(follow.astype(f32))
+            stats["mb/controller_finite"] = _finite(mb.ctrl).astype(f32)
         state, step_stats = collect(state._replace(key=key), action, noise_state, refit_key, hp, plan=True)
         stats.update(step_stats)
         if use_nn:

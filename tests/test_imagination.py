@@ -175,6 +175,43 @@ def test_in_loop_ilqg_on_fitted_equals_true_model(short_run):
     np.testing.assert_allclose(mb.ctrl.K[..., :2], ref.K[..., :2], atol=5e-3)
     np.testing.assert_allclose(mb.ctrl.X, ref.X, atol=5e-3)
     assert 0 < int(np.sum(mb.use_ilqg)) < 8  # p = 0.5 of 8 envs, fixed seed
+    assert float(short_run[5]["mb/controller_finite"]) == 1.0
+
+
+def test_a_failed_ilqg_step_is_not_followed():
+    """Controls that do nothing (B = 0) under a cost concave in u (reward +|u|²): Q̃_uu = −2I + μ·fᵤᵀfᵤ
+    with fᵤ ≈ 0 never turns positive definite, so the in-loop iLQG step ends at μ_max with NaN gains.
+    With p = 0 every env would follow that controller; none may (a NaN action reaches the physics,
+    the replay and then the parameters: seen on cartpole_swingup, where every episode then ended at
+    once and each step refitted). The batch is the policy's, and the metrics say why."""
+    T = T_SHORT
+
+    def init(key):
+        return jnp.concatenate([jax.random.uniform(key, (2,), minval=-1.0, maxval=1.0), jnp.zeros((1,))])
+
+    def observe(x):
+        return jnp.concatenate([x[:2], x[2:] / T])
+
+    def transition(x, u):
+        x1 = jnp.concatenate([jnp.asarray(A) @ x[:2], (x[2] + 1.0)[None]])
+        return x1, u @ u - x[:2] @ x[:2], observe(x1), jnp.zeros((), bool)
+
+    model = make_model(3, 2, init, transition, observe, lambda x: jnp.zeros((), bool))
+    env = Env(EnvSpec(name="inert", obs_dim=3, act_dim=2, episode_length=T, dt=1.0, source="test"), model)
+    cfg = base_cfg(T, total_steps=8 * 4 * T)
+    trainer = make_train_mb(cfg, MBConfig(imagination_steps=2, ilqg_exploration=True), env)
+    hp = HP._replace(mb_policy_prob=jnp.float32(0.0))
+    state = jax.jit(trainer.warmup)(jax.jit(trainer.init)(jax.random.key(0), hp), hp)
+    state, metrics = jax.jit(trainer.chunk)(state, hp)
+    assert int(state.mb.refits) == 4 and not np.all(np.isfinite(np.asarray(state.mb.ctrl.K)))
+    # The chunk's two batches: the first under warmup's unplanned (zero, finite) controller, which
+    # nobody follows; the second under refit 3's NaN one, which all 8 envs would follow at p = 0.
+    assert float(metrics["mb/controller_finite"]) == 0.5 and float(metrics["mb/ilqg_fraction"]) == 0.0
+    assert not np.any(state.mb.use_ilqg)
+    assert float(metrics["health/params_finite"]) == 1.0
+    for leaf in jax.tree.leaves((state.replay, state.mb.X, state.mb.U, state.env.physics)):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            assert np.all(np.isfinite(np.asarray(leaf)))
 
 
 def test_refuses_terminating_and_misconfigured():
