@@ -174,7 +174,8 @@ SETTINGS: dict[str, PlanSettings] = {
     ),
     # reward = linear ramp in forward speed on [0, 10], flat outside: shaped by −(root forward velocity),
     # which is the torso's speed up to the centre-of-mass offset; the reward itself is left out of the
-    # cost (its speed sensor would put the physics' kinematics in the cost's Hessian).
+    # cost (its speed sensor would put the physics' kinematics in the cost's Hessian). Measured (H200,
+    # 16 episodes): 190.8 ± 15.5, a weak "1" (DDPG reaches 713); on a CPU it runs ~0.4 s an iteration.
     "cheetah_run": PlanSettings(
         horizon_seconds=0.3,
         iterations_per_step=1,
