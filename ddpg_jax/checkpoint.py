@@ -60,6 +60,21 @@ class Checkpointer:
         )
         return out["state"], dict(out["meta"])
 
+    def restore_runs(self, abstract_of, widths) -> tuple[Any, dict[str, Any], int]:
+        """Restore a carry whose leading axis holds runs, trying each width in `widths` in turn:
+        `abstract_of(w)` is the abstract carry of w runs. A carry is written at its program's width
+        (`run.program_width`: two runs per device at least on CPU, one on GPU), so a GPU run resumed
+        on a CPU, or a run written before that padding, is stored at another width than the one asked
+        for. Returns (state, meta, the width it was stored at); re-raises the first error if none fits."""
+        errors = []
+        for w in dict.fromkeys(widths):
+            try:
+                state, meta = self.restore(abstract_of(w))
+                return state, meta, w
+            except ValueError as err:  # orbax: "Requested shape ... is not compatible with the stored shape"
+                errors.append(err)
+        raise errors[0]
+
     def close(self) -> None:
         self.manager.wait_until_finished()
         self.manager.close()

@@ -30,7 +30,7 @@ class EvalArgs:
 def evaluate_run(run_dir: str | Path, episodes: int, seed: int) -> dict:
     """Returns the checkpoint step and the per-episode undiscounted returns of the greedy policy."""
     from ddpg_jax import agents
-    from ddpg_jax.run import build_trainer, make_env
+    from ddpg_jax.run import build_trainer, make_env, program_width
     from ddpg_jax.sweep import load_model_based, load_run_config
     from ddpg_jax.train import evaluate_policy
 
@@ -42,11 +42,14 @@ def evaluate_run(run_dir: str | Path, episodes: int, seed: int) -> dict:
     cfg, hp, run_seed = load_run_config(run_dir)
     env = make_env(cfg)
     trainer = build_trainer(cfg, env, load_model_based(run_dir))
-    hps = jax.tree.map(lambda x: jnp.asarray([x], jnp.float32), hp)
-    abstract = jax.eval_shape(jax.vmap(trainer.init), jnp.stack([jax.random.key(run_seed)]), hps)
+
+    def abstract_of(w):  # the run and its padding copies (`run.program_width`)
+        hps = jax.tree.map(lambda x: jnp.full((w,), x, jnp.float32), hp)
+        return jax.eval_shape(jax.vmap(trainer.init), jnp.stack([jax.random.key(run_seed)] * w), hps)
+
     ckpt = Checkpointer(run_dir, keep=cfg.keep_checkpoints)
     try:
-        state, _ = ckpt.restore(abstract)
+        state, _, _ = ckpt.restore_runs(abstract_of, [program_width(1), 1])
         step = ckpt.latest_step()
     finally:
         ckpt.close()

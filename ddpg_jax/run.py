@@ -217,6 +217,27 @@ def stack_hparams(hps: list[HParams]) -> HParams:
     return jax.tree.map(lambda *v: jnp.asarray(np.array(v, np.float32)), *hps)
 
 
+# On CPU a compiled program holds at least this many runs per device. XLA simplifies an axis of size
+# 1 away (degenerate dimensions), which changes the layouts and reduction orders it picks, so seed k
+# run alone differed from seed k among others in the last bits (~1e-9 after one update with layer
+# norm or TD3's twin critics); for every width >= 2 the bits agree (checked 2, 3, 5 and 8 wide). The
+# extra run repeats the last one and is discarded. Not on GPU, where runs are equal to a tolerance
+# only and a second copy would double a solo run's memory.
+MIN_RUNS_PER_DEVICE_CPU = 2
+
+
+def min_runs_per_device() -> int:
+    """Runs per device the compiled program holds at least (2 on CPU, 1 elsewhere)."""
+    return MIN_RUNS_PER_DEVICE_CPU if jax.default_backend() == "cpu" else 1
+
+
+def program_width(num: int, pad_to: int | None = None, devices: int = 1) -> int:
+    """Runs in the compiled program for `num` runs: at least `pad_to`, at least `min_runs_per_device()`
+    per device, and a multiple of `devices` (padding, never a failure inside XLA)."""
+    width = max(num, pad_to or num, min_runs_per_device() * devices)
+    return width + -width % devices
+
+
 def drive(
     cfg: Config,
     env: Any,
@@ -232,15 +253,15 @@ def drive(
 ) -> tuple[list[dict[str, Any]], Any]:
     """Run R runs of one Config as one vmapped program; checkpoints go to `state_dir/checkpoints`.
 
-    A single run is the case R = 1 of the same code path. The run axis is padded to `pad_to` (a
-    multiple of the device count when sharding; padding repeats the last run and is discarded) and,
-    with several devices, sharded over a 1-D mesh named "runs".
+    A single run is the case R = 1 of the same code path. The run axis is padded (`program_width`) to
+    `pad_to`, to a multiple of the device count when sharding, and on CPU to two runs per device at
+    least, so that a run's bits do not depend on how many runs share its program; padding repeats
+    the last run and is discarded. With several devices the axis is sharded over a 1-D mesh "runs".
     """
     cache_dir = enable_compilation_cache()
     trainer = trainer or build_trainer(cfg, env)
     num = len(runs)
-    width = max(num, pad_to or num)
-    width += -width % len(jax.devices()) if shard else 0  # pad, never fail inside XLA
+    width = program_width(num, pad_to, len(jax.devices()) if shard else 1)
     padded = runs + [runs[-1]] * (width - num)
     keys = jnp.stack([jax.random.key(r.seed) for r in padded])
     hps = stack_hparams([r.hp for r in padded])
@@ -272,7 +293,15 @@ def drive(
     start_chunk = 0
     histories: list[list[dict[str, Any]]] = [[] for _ in runs]
     if resume:
-        state, meta = ckpt.restore(abstract)
+
+        def abstract_of(w):
+            idx = np.minimum(np.arange(w), num - 1)
+            return jax.eval_shape(v_init, keys[idx], jax.tree.map(lambda x: x[idx], hps))
+
+        legacy = max(num, pad_to or num) + (-max(num, pad_to or num) % len(jax.devices()) if shard else 0)
+        state, meta, stored = ckpt.restore_runs(abstract_of, [width, legacy, num])
+        if stored != width:  # keep the real runs, pad with copies of the last (exact: same seed, same hp)
+            state = jax.tree.map(lambda x: x[np.minimum(np.arange(width), num - 1)], state)
         state = place(state)
         start_chunk = int(meta["chunks_done"])
         histories = meta["histories"]

@@ -169,19 +169,21 @@ def available_bytes(limit_gb: float | None) -> int:
     return int(0.7 * os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES"))
 
 
-def group_sizes(num_runs: int, per_run: int, available: int, devices: int) -> list[int]:
+def group_sizes(num_runs: int, per_run: int, available: int, devices: int, per_device: int = 1) -> list[int]:
     """Split `num_runs` into sequential groups that fit in `available` bytes, sizes a multiple of `devices`.
 
-    Groups are padded to equal width (one compile serves them all). Raises ConfigError if one
-    run per device does not fit.
+    Groups are padded to equal width (one compile serves them all), and a program holds at least
+    `per_device` runs per device (`run.min_runs_per_device()`: 2 on CPU). Raises ConfigError if that
+    smallest program does not fit.
     """
     fit = available // max(per_run, 1)
     fit -= fit % devices
-    if fit < devices:
+    if fit < devices * per_device:
         gib = per_run / 2**30
         raise ConfigError(
-            f"one run needs ~{gib:.2f} GiB but only {available / 2**30:.2f} GiB is available "
-            f"(for {devices} device(s)); lower replay_capacity or num_envs"
+            f"{per_device} run(s) per device need ~{per_device * gib:.2f} GiB each but only "
+            f"{available / 2**30:.2f} GiB is available (for {devices} device(s)); "
+            "lower replay_capacity or num_envs"
         )
     groups = math.ceil(num_runs / fit)
     width = math.ceil(num_runs / groups)
@@ -206,7 +208,15 @@ def _split_static(point: dict[str, Any], mbcfg: Any) -> tuple[dict[str, Any], di
 
 
 def run_sweep(args: SweepArgs) -> dict[str, Any]:
-    from ddpg_jax.run import RunSpec, build_trainer, drive, make_env, prepare_dir, write_run_config
+    from ddpg_jax.run import (
+        RunSpec,
+        build_trainer,
+        drive,
+        make_env,
+        min_runs_per_device,
+        prepare_dir,
+        write_run_config,
+    )
 
     if args.seeds < 1:
         raise ConfigError(f"--seeds={args.seeds}; must be >= 1")
@@ -256,7 +266,8 @@ def run_sweep(args: SweepArgs) -> dict[str, Any]:
             hp0 = points[0][1]
             per_run += carry_bytes(trainer, hp0) - carry_bytes(build_trainer(cfg, env), hp0)
         devices = len(jax.devices())
-        sizes = group_sizes(len(runs), per_run, available_bytes(args.memory_limit_gb), devices)
+        available = available_bytes(args.memory_limit_gb)
+        sizes = group_sizes(len(runs), per_run, available, devices, min_runs_per_device())
         width = max(sizes)
         start = 0
         for size in sizes:

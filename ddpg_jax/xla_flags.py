@@ -9,10 +9,13 @@ kernels can call it too, or set the flags itself).
   fused multiply-reduce (LayerNorm's backward pass, Adam inside a `lax.scan`) by the sizes of the
   outer (vmapped) axes, so seed k of a vmapped sweep differed from the solo run of seed k in the
   last bits (2e-10 in the actor's parameters after two updates, growing over a run). With both off,
-  XLA's elemental emitter gives the same bits for any run-axis width (`tests/test_sweep.py`,
-  `tests/test_ddpg.py`) — except, still, for networks with layer norm (the `fast` preset) and for
-  TD3's twin critics, where repeated updates differ by ~1e-7 relative after 4 steps, and for a
-  sweep sharded over several devices (a known gap; strict-xfail tests mark it). On a
+  XLA's elemental emitter gives the same bits for any run-axis width of 2 or more
+  (`tests/test_sweep.py`, `tests/test_ddpg.py`). A width of 1 is compiled differently still (XLA
+  simplifies the size-1 axis away, and with layer norm — the `fast` preset — or TD3's twin critics
+  the layouts and reduction orders then differ, ~1e-9 after one update); so on CPU `run.drive`
+  never compiles fewer than two runs per device (`run.program_width`). A sweep sharded over several
+  devices still differs from the unsharded one in the last bits (the partitioned program compiles
+  differently; a known gap, tested to a tolerance). On a
   2-core CPU the `fast` training chunk ran no slower (730 vs 417 and 827 env-steps/s without and
   with them, three alternating measurements on a machine shared with other work).
 * GPU, on request (`--deterministic`): `--xla_gpu_deterministic_ops=true`, deterministic reductions

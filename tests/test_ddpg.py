@@ -12,6 +12,7 @@ import pytest
 
 from ddpg_jax import ddpg
 from ddpg_jax.config import Config, HParams
+from ddpg_jax.run import program_width
 from ddpg_jax.types import Transition
 
 SPEC = types.SimpleNamespace(obs_dim=2, act_dim=1)
@@ -241,25 +242,13 @@ def test_config_dataclass_is_hashable():
     assert hash(cfg) == hash(dataclasses.replace(cfg))
 
 
-WIDTH_GAP = pytest.mark.xfail(
-    strict=True,
-    reason="with layer norm or TD3's twin critics, XLA's CPU backend still emits width-dependent "
-    "code somewhere in repeated updates (1e-7 relative after 4); not found yet — see ddpg_jax/xla_flags.py",
-)
-
-
-@pytest.mark.parametrize(
-    "algo, norm",
-    [
-        ("ddpg", "none"),
-        pytest.param("td3", "none", marks=WIDTH_GAP),
-        pytest.param("ddpg", "layer", marks=WIDTH_GAP),
-    ],
-)
+@pytest.mark.parametrize("algo, norm", [("ddpg", "none"), ("td3", "none"), ("ddpg", "layer")])
 def test_scanned_updates_inside_a_vmap_are_bitwise_equal_to_the_solo_run(algo, norm):
-    """Seed k inside a width-3 vmap gives the bits of seed k alone (the XLA flags of
-    `ddpg_jax.xla_flags`, set by conftest as by the CLI): 4 scanned Adam updates, the pattern where
-    XLA's CPU fusion emitters differed in the last bits before those flags."""
+    """Seed k inside a width-3 vmap gives the bits of seed k alone, run as `run.drive` runs it: a
+    program of `run.program_width(1)` runs (on CPU two: the run and a discarded copy), with the XLA
+    flags of `ddpg_jax.xla_flags` (set by conftest as by the CLI). 4 scanned Adam updates: the pattern
+    where XLA's CPU fusion emitters differed in the last bits before those flags, and where a width-1
+    program (its run axis simplified away) still differs with layer norm or twin critics."""
     extra = dict(twin_critics=True, policy_delay=2, target_smoothing=True) if algo == "td3" else {}
     cfg = Config(actor_hidden=(64, 64), critic_hidden=(64, 64), norm=norm, batch_size=32, **extra)
     hp = HParams(actor_lr=1e-3, critic_lr=1e-3, critic_weight_decay=0.0, gamma=0.99, tau=0.01).as_arrays()
@@ -281,9 +270,11 @@ def test_scanned_updates_inside_a_vmap_are_bitwise_equal_to_the_solo_run(algo, n
 
     keys = jax.random.split(jax.random.key(3), 3)
     wide = jax.jit(jax.vmap(run))(keys)
-    solo = jax.jit(jax.vmap(run))(keys[1:2])
+    solo = jax.jit(jax.vmap(run))(keys[jnp.ones((program_width(1),), jnp.int32)])  # seed 1 (and copies)
     plain = lambda t: [
         np.asarray(x) for x in jax.tree.leaves(t) if not jnp.issubdtype(x.dtype, jax.dtypes.extended)
     ]
-    for a, b in zip(plain(jax.tree.map(lambda x: x[1:2], wide)), plain(solo), strict=True):
+    for a, b in zip(
+        plain(jax.tree.map(lambda x: x[1], wide)), plain(jax.tree.map(lambda x: x[0], solo)), strict=True
+    ):
         np.testing.assert_array_equal(a, b)

@@ -20,7 +20,7 @@ from probes import Probe
 from ddpg_jax import cli, sweep, xla_flags
 from ddpg_jax.checkpoint import Checkpointer
 from ddpg_jax.config import HParams, apply_overrides, make_preset
-from ddpg_jax.run import RunSpec, drive
+from ddpg_jax.run import RunSpec, drive, program_width
 from ddpg_jax.train import make_train
 
 CHILD = Path(__file__).with_name("child.py")
@@ -103,8 +103,9 @@ def test_two_processes_same_seed_are_bitwise_equal_and_resume_equals_uninterrupt
     # the resumed run's final carry equals the uninterrupted one's, leaf for leaf
     cfg, hp = small_cfg()
     trainer = make_train(cfg, Probe("obs"))
-    keys = jnp.stack([jax.random.key(3)])
-    abstract = jax.eval_shape(jax.vmap(trainer.init), keys, jax.tree.map(lambda x: jnp.asarray([x]), hp))
+    w = program_width(1)  # the run and its copy on CPU
+    keys = jnp.stack([jax.random.key(3)] * w)
+    abstract = jax.eval_shape(jax.vmap(trainer.init), keys, jax.tree.map(lambda x: jnp.asarray([x] * w), hp))
     sa, _ = Checkpointer(full).restore(abstract)
     sb, _ = Checkpointer(part).restore(abstract)
     leaves = lambda s: [
@@ -132,13 +133,41 @@ def test_different_seeds_differ_and_vmapped_seed_matches_solo(tmp_path):
     assert solo[1] == vm[1]  # seed 1 alone and inside a width-3 vmap: every metric bitwise equal
 
 
+def test_resume_of_a_carry_stored_at_another_run_width(tmp_path, monkeypatch):
+    """A checkpoint written by a program of one run (a GPU run, or one from before CPU programs held
+    two runs per device) resumes on the CPU's two-run program: the restored run is padded with a copy
+    of itself. With this config (no layer norm) the two widths give the same bits, so the resumed run
+    equals the uninterrupted one-run program exactly."""
+    import ddpg_jax.run
+
+    cfg_full, hp = small_cfg()
+    cfg_part, _ = small_cfg(total_steps=896)
+    hp = HParams(**{k: float(v) for k, v in hp._asdict().items()})
+
+    def go(name, cfg, **kw):
+        spec = RunSpec(3, hp, tmp_path / name / "run")
+        spec.out.mkdir(parents=True, exist_ok=True)
+        drive(cfg, Probe("obs"), [spec], tmp_path / name, progress=False, plots=False, **kw)
+        return lines(spec.out)
+
+    monkeypatch.setattr(ddpg_jax.run, "min_runs_per_device", lambda: 1)
+    full = go("full", cfg_full)
+    go("part", cfg_part)
+    monkeypatch.undo()
+    assert program_width(1) == 2
+    assert go("part", cfg_full, resume=True) == full
+
+
 def test_kill_during_saves_leaves_a_loadable_checkpoint(tmp_path):
     out = tmp_path / "killed"
     argv = ["train", "--env", "probe", "--out", str(out), "--no-progress", *SETS, "--total-steps", "60000"]
     cfg, hp = small_cfg()
     trainer = make_train(cfg, Probe("obs"))
+    w = program_width(1)
     abstract = jax.eval_shape(
-        jax.vmap(trainer.init), jnp.stack([jax.random.key(0)]), jax.tree.map(lambda x: jnp.asarray([x]), hp)
+        jax.vmap(trainer.init),
+        jnp.stack([jax.random.key(0)] * w),
+        jax.tree.map(lambda x: jnp.asarray([x] * w), hp),
     )
     rng = random.Random(0)
     for attempt in range(3):
@@ -199,7 +228,8 @@ def test_sharded_sweep_equals_unsharded(tmp_path):
         a = lines(tmp_path / "plain" / "runs" / "base" / f"seed_{seed}")
         b = lines(tmp_path / "sharded" / "runs" / "base" / f"seed_{seed}")
         for x, y in zip(a, b, strict=True):
-            for k in x:  # 3 runs padded to 4 over 4 devices: width 1 per device vs width 3 in one
+            for k in x:  # 3 runs padded to 8 over 4 devices (two per device) vs width 3 in one program:
+                # close, not bitwise (the SPMD-partitioned program is compiled differently; a known gap)
                 np.testing.assert_allclose(
                     np.asarray(x[k], float), np.asarray(y[k], float), rtol=1e-3, atol=1e-6
                 )
@@ -214,6 +244,7 @@ def test_sharded_sweep_equals_unsharded(tmp_path):
         (["sweep", "--env", "probe", "--grid", "bogus=1,2"], "unknown grid key 'bogus'"),
         (["sweep", "--env", "probe", "--grid", "num_envs=a,b"], "expected a value of type int"),
         (["resume", "/nonexistent/run"], "neither a run nor a sweep"),
+        (["sweep", "--env", "pendulum_swingup", "--memory-limit-gb", "1e-6"], "run(s) per device need ~"),
     ],
 )
 def test_bad_sweep_input_exits_2(argv, needle, capsys, tmp_path):
