@@ -229,9 +229,10 @@ def test_sharded_sweep_equals_unsharded(tmp_path):
         b = lines(tmp_path / "sharded" / "runs" / "base" / f"seed_{seed}")
         for x, y in zip(a, b, strict=True):
             for k in x:  # 3 runs padded to 8 over 4 devices (two per device) vs width 3 in one program:
-                # close, not bitwise (the SPMD-partitioned program is compiled differently; a known gap)
+                # float32 rounding, not bitwise (the SPMD-partitioned program is compiled differently;
+                # measured: at most 2.4e-7 relative, in the Q values and losses; returns bitwise)
                 np.testing.assert_allclose(
-                    np.asarray(x[k], float), np.asarray(y[k], float), rtol=1e-3, atol=1e-6
+                    np.asarray(x[k], float), np.asarray(y[k], float), rtol=1e-5, atol=1e-8
                 )
     summary = json.loads((tmp_path / "sharded" / "runs" / "base" / "seed_0" / "summary.json").read_text())
     assert summary["runs_in_program"] == 3
