@@ -181,7 +181,7 @@ def group_sizes(num_runs: int, per_run: int, available: int, devices: int, per_d
     if fit < devices * per_device:
         gib = per_run / 2**30
         raise ConfigError(
-            f"{per_device} run(s) per device need ~{per_device * gib:.2f} GiB each but only "
+            f"{per_device} run(s) per device need ~{per_device * gib:.2f} GiB per device but only "
             f"{available / 2**30:.2f} GiB is available (for {devices} device(s)); "
             "lower replay_capacity or num_envs"
         )
