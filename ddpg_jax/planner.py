@@ -349,24 +349,30 @@ def plan_anchors(
     t0 = time.perf_counter()
     rand = random_returns(env, random_episodes, random_key, steps_)
     random_s = time.perf_counter() - t0
+    return anchor_record(env, settings, steps_, returns, timing, rand, random_s)
+
+
+def anchor_record(env, settings: PlanSettings, steps: int, returns, timing: dict, rand, random_s: float):
+    """The anchors-file record of one task from its planner returns [N] (with `timing`'s
+    compile_seconds and run_seconds) and random returns [M] (played in `random_s` seconds)."""
     return {
         "env": env.spec.name,
-        "episode_steps": steps_,
-        "full_episode": steps_ == env.spec.episode_length,
+        "episode_steps": steps,
+        "full_episode": steps == env.spec.episode_length,
         "planner": {
             "mean": float(np.mean(returns)),
             "std": float(np.std(returns)),
-            "episodes": episodes,
+            "episodes": len(returns),
             "returns": [float(r) for r in returns],
             "settings": {**settings.to_json(), "horizon_steps": settings.horizon(env.spec.dt)},
             "compile_seconds": timing["compile_seconds"],
             "run_seconds": timing["run_seconds"],
-            "wall_seconds_per_control_step": timing["run_seconds"] / steps_,
+            "wall_seconds_per_control_step": timing["run_seconds"] / steps,
         },
         "random": {
             "mean": float(np.mean(rand)),
             "std": float(np.std(rand)),
-            "episodes": random_episodes,
+            "episodes": len(rand),
             "seconds": random_s,
         },
         "device": str(jax.devices()[0].device_kind),

@@ -173,30 +173,8 @@ def main(argv=None) -> int:
         }
         rows.emit(row)
         if args.anchors:
-            record = {
-                "env": task,
-                "episode_steps": steps[task],
-                "full_episode": steps[task] == env.spec.episode_length,
-                "planner": {
-                    "mean": row["planner_mean"],
-                    "std": row["planner_std"],
-                    "episodes": args.episodes,
-                    "returns": row["returns"],
-                    "settings": {**settings.to_json(), "horizon_steps": row["horizon_steps"]},
-                    "compile_seconds": row["compile_s"],
-                    "run_seconds": run_s,
-                    "wall_seconds_per_control_step": run_s / steps[task],
-                },
-                "random": {
-                    "mean": row["random_mean"],
-                    "std": row["random_std"],
-                    "episodes": args.random_episodes,
-                    "seconds": random_s,
-                },
-                "device": meta["device"],
-                "backend": meta["backend"],
-                "jax": meta["jax"],
-            }
+            timing = {"compile_seconds": row["compile_s"], "run_seconds": run_s}
+            record = planner.anchor_record(env, settings, steps[task], returns, timing, rand, random_s)
             args.anchors.mkdir(parents=True, exist_ok=True)
             write_json(
                 args.anchors / f"{task}.json", {"format": planner.ANCHORS_FORMAT, "tasks": {task: record}}
