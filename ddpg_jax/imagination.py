@@ -90,7 +90,14 @@ from ddpg_jax import agents, dynamics, ilqg, optim
 from ddpg_jax.config import Config, ConfigError, HParams
 from ddpg_jax.noise import NoiseParams, make_noise
 from ddpg_jax.replay import make_flat_replay, make_replay
-from ddpg_jax.train import Trainer, _mean_update_metrics, _reduce_chunk, make_train, record_step
+from ddpg_jax.train import (
+    Trainer,
+    _mean_update_metrics,
+    _reduce_chunk,
+    all_finite,
+    make_train,
+    record_step,
+)
 from ddpg_jax.types import Metrics, Transition
 
 ILQG_MODELS = ("fitted", "true")
@@ -432,11 +439,6 @@ def _any_run(pred: jax.Array) -> jax.Array:
 # Trainer ----------------------------------------------------------------------------------------------
 
 
-def _finite(tree) -> jax.Array:
-    """[] bool: every leaf of `tree` is finite."""
-    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(tree)]))
-
-
 def make_train_mb(cfg: Config, mbcfg: MBConfig, env: Any) -> Trainer:
     """Build the model-based NAF training functions (same `Trainer` surface as `train.make_train`).
 
@@ -564,7 +566,7 @@ def make_train_mb(cfg: Config, mbcfg: MBConfig, env: Any) -> Trainer:
             # A backward pass that found no positive-definite Q̃_uu up to μ_max (e.g. a fitted model
             # whose controls barely act, under a cost concave in u) leaves NaN gains: nobody
             # follows such a controller; this batch of episodes is the policy's.
-            use_ilqg = ~jax.random.bernoulli(key, _policy_prob(hp), (E,)) & _finite(ctrl)
+            use_ilqg = ~jax.random.bernoulli(key, _policy_prob(hp), (E,)) & all_finite(ctrl)
         return mb._replace(
             X_old=mb.X,
             U_old=mb.U,
@@ -693,7 +695,7 @@ def make_train_mb(cfg: Config, mbcfg: MBConfig, env: Any) -> Trainer:
             follow = mb.use_ilqg & mb.have_model & jnp.all(jnp.isfinite(a_ctrl), axis=-1)
             action = jnp.where(follow[:, None], jnp.clip(a_ctrl, -1.0, 1.0), action)
             stats["mb/ilqg_fraction"] = jnp.mean(follow.astype(f32))
-            stats["mb/controller_finite"] = _finite(mb.ctrl).astype(f32)
+            stats["mb/controller_finite"] = all_finite(mb.ctrl).astype(f32)
         state, step_stats = collect(state._replace(key=key), action, noise_state, refit_key, hp, plan=True)
         stats.update(step_stats)
         if use_nn:

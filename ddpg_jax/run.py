@@ -231,10 +231,13 @@ def min_runs_per_device() -> int:
     return MIN_RUNS_PER_DEVICE_CPU if jax.default_backend() == "cpu" else 1
 
 
-def program_width(num: int, pad_to: int | None = None, devices: int = 1) -> int:
-    """Runs in the compiled program for `num` runs: at least `pad_to`, at least `min_runs_per_device()`
-    per device, and a multiple of `devices` (padding, never a failure inside XLA)."""
-    width = max(num, pad_to or num, min_runs_per_device() * devices)
+def program_width(
+    num: int, pad_to: int | None = None, devices: int = 1, per_device: int | None = None
+) -> int:
+    """Runs in the compiled program for `num` runs: at least `pad_to`, at least `per_device` (default
+    `min_runs_per_device()`) per device, and a multiple of `devices` (padding, never a failure inside XLA)."""
+    per_device = min_runs_per_device() if per_device is None else per_device
+    width = max(num, pad_to or num, per_device * devices)
     return width + -width % devices
 
 
@@ -261,7 +264,8 @@ def drive(
     cache_dir = enable_compilation_cache()
     trainer = trainer or build_trainer(cfg, env)
     num = len(runs)
-    width = program_width(num, pad_to, len(jax.devices()) if shard else 1)
+    devices = len(jax.devices()) if shard else 1
+    width = program_width(num, pad_to, devices)
     padded = runs + [runs[-1]] * (width - num)
     keys = jnp.stack([jax.random.key(r.seed) for r in padded])
     hps = stack_hparams([r.hp for r in padded])
@@ -298,7 +302,7 @@ def drive(
             idx = np.minimum(np.arange(w), num - 1)
             return jax.eval_shape(v_init, keys[idx], jax.tree.map(lambda x: x[idx], hps))
 
-        legacy = max(num, pad_to or num) + (-max(num, pad_to or num) % len(jax.devices()) if shard else 0)
+        legacy = program_width(num, pad_to, devices, per_device=1)  # before the CPU minimum; a GPU run
         state, meta, stored = ckpt.restore_runs(abstract_of, [width, legacy, num])
         if stored != width:  # keep the real runs, pad with copies of the last (exact: same seed, same hp)
             state = jax.tree.map(lambda x: x[np.minimum(np.arange(width), num - 1)], state)

@@ -207,13 +207,15 @@ def _reduce_chunk(per_iter: Metrics, state: TrainState) -> Metrics:
             jnp.sum(moved), 1
         )
         del out["losses/actor_updated"]
-    leaves = jax.tree.leaves(state.agent)
-    finite = jnp.all(
-        jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves if jnp.issubdtype(x.dtype, jnp.floating)])
-    )
-    out["health/params_finite"] = finite.astype(jnp.float32)
+    out["health/params_finite"] = all_finite(state.agent).astype(jnp.float32)
     out["charts/iteration"] = state.iteration.astype(jnp.float32)
     return out
+
+
+def all_finite(tree: Any) -> jax.Array:
+    """[] bool: every floating-point leaf of `tree` is finite."""
+    leaves = [x for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
 
 
 def evaluate_policy(

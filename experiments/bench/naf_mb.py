@@ -34,7 +34,7 @@ import json
 import sys
 from pathlib import Path
 
-from experiments.bench.naf_vs_ddpg import _entries, analyse, table, within
+from experiments.bench.naf_vs_ddpg import analyse, sweep_entries, table, within
 
 # sweep name -> (its --set items, its --grid items)
 SWEEPS: dict[str, tuple[list[str], list[str]]] = {
@@ -108,7 +108,7 @@ def plot(out: Path, rows: list[dict], path: Path, episode_length: int) -> None:
         for r in (r for r in rows if r["task"] == task):
             curves = []
             sweep_dir = out / f"{task}-{VARIANTS[r['variant']][0]}"
-            for entry in _entries(sweep_dir):
+            for entry in sweep_entries(sweep_dir):
                 if variant_of(sweep_dir, entry) != r["variant"]:
                     continue
                 lines = (sweep_dir / entry["dir"] / "metrics.jsonl").read_text()

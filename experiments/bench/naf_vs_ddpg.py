@@ -54,7 +54,7 @@ def first_within(curve: list[dict], target: float) -> dict | None:
     return next((x for x in curve if x.get("eval/episodic_return", -1e30) >= target), None)
 
 
-def _entries(sweep_dir: Path) -> list[dict]:
+def sweep_entries(sweep_dir: Path) -> list[dict]:
     """index.json's entries; for a sweep stopped before it wrote them, the same from sweep.json and
     each run's config.json (its summary then has no timings)."""
     if (sweep_dir / "index.json").exists():
@@ -78,7 +78,7 @@ def analyse(out: Path, episode_length: int = 1000, group=None, column: str = "al
     sweeps = sorted(p for p in out.iterdir() if (p / "sweep.json").exists())
     runs: dict[tuple[str, str], list[tuple[int, list[dict], dict]]] = {}
     for sweep_dir in sweeps:
-        for entry in _entries(sweep_dir):
+        for entry in sweep_entries(sweep_dir):
             s = entry["summary"]
             curve = _curve(sweep_dir / entry["dir"])
             if not curve:
