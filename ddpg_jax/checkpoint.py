@@ -60,14 +60,35 @@ class Checkpointer:
         )
         return out["state"], dict(out["meta"])
 
+    def stored_width(self, step: int | None = None) -> int | None:
+        """The leading (run) axis of the carry stored at `step` (default: the latest), read from
+        orbax's array metadata without restoring anything; None if there is no step or no metadata."""
+        step = self.manager.latest_step() if step is None else step
+        if step is None:
+            return None
+        try:
+            tree = ocp.StandardCheckpointHandler().metadata(self.directory / str(step) / "state")
+        except Exception:  # noqa: BLE001 - another orbax layout: restore_runs falls back to trying
+            return None
+        shapes = [
+            leaf.shape
+            for leaf in jax.tree.leaves(tree, is_leaf=lambda x: hasattr(x, "shape"))
+            if getattr(leaf, "shape", None)
+        ]
+        return int(shapes[0][0]) if shapes else None
+
     def restore_runs(self, abstract_of, widths) -> tuple[Any, dict[str, Any], int]:
-        """Restore a carry whose leading axis holds runs, trying each width in `widths` in turn:
-        `abstract_of(w)` is the abstract carry of w runs. A carry is written at its program's width
-        (`run.program_width`: two runs per device at least on CPU, one on GPU), so a GPU run resumed
-        on a CPU, or a run written before that padding, is stored at another width than the one asked
-        for. Returns (state, meta, the width it was stored at); re-raises the first error if none fits."""
+        """Restore a carry whose leading axis holds runs, at the width it was stored at: `abstract_of(w)`
+        is the abstract carry of w runs, `widths` the widths that may be stored. A carry is written at
+        its program's width (`run.program_width`: two runs per device at least on CPU, one on GPU), so
+        a GPU run resumed on a CPU, or a run written before that padding, is stored at another width
+        than the one asked for. The stored width (`stored_width`) is tried first, then the others in
+        turn. Returns (state, meta, the width it was stored at); re-raises the first error if none
+        fits."""
+        stored = self.stored_width()
+        order = sorted(dict.fromkeys(widths), key=lambda w: w != stored)  # stable: the stored one first
         errors = []
-        for w in dict.fromkeys(widths):
+        for w in order:
             try:
                 state, meta = self.restore(abstract_of(w))
                 return state, meta, w

@@ -280,3 +280,24 @@ def test_eval_restores_the_checkpoint_and_reports_returns(tmp_path, capsys, monk
     # Probe "obs": reward = obs = ±1 on the only step, whatever the action: returns are ±1.
     assert result["episodes"] == 8 and result["checkpoint_step"] == 768
     assert abs(result["mean"]) <= 1.0 and result["std"] > 0.5
+
+
+def test_restore_runs_reads_the_stored_width_first(tmp_path):
+    """`Checkpointer.stored_width` is the leading axis the carry was saved with, and `restore_runs`
+    restores at it without first trying (and failing at) the other widths it is given."""
+    tree = {"w": jnp.arange(6.0).reshape(3, 2), "n": jnp.arange(3, dtype=jnp.int32)}
+    ckpt = Checkpointer(tmp_path, keep=1)
+    assert ckpt.stored_width() is None
+    ckpt.save(5, tree, {"chunks_done": 1})
+    ckpt.wait()
+    assert ckpt.stored_width() == 3 and ckpt.stored_width(5) == 3
+    asked = []
+
+    def abstract_of(w):
+        asked.append(w)
+        return {"w": jax.ShapeDtypeStruct((w, 2), jnp.float32), "n": jax.ShapeDtypeStruct((w,), jnp.int32)}
+
+    state, meta, stored = ckpt.restore_runs(abstract_of, [2, 1, 3])
+    ckpt.close()
+    assert (stored, asked, meta["chunks_done"]) == (3, [3], 1)
+    np.testing.assert_array_equal(np.asarray(state["w"]), np.arange(6.0).reshape(3, 2))
