@@ -130,6 +130,20 @@ time.sleep(0.05)
 """
 
 
+def test_compile_time_breakdown_times_every_program_of_a_run(probe_env):
+    """`--breakdown-child`'s row: tracing + lowering and compiling of each program `run.drive`
+    builds, in drive's order, and totals that are the sums of the programs' seconds."""
+    row = compile_time.breakdown("pendulum_swingup", "ddpg", "fast", compile_time.TINY_SETS, 1)
+    programs = row["programs"]
+    assert list(programs) == ["eval_shape", "init", "warmup", "chunk", "evaluate"]
+    assert programs["eval_shape"]["compile_s"] == 0.0
+    for name, p in programs.items():
+        positive(p, "trace_lower_s", *(["compile_s"] if name != "eval_shape" else []))
+    positive(row, "import_s", "env_s", "trace_lower_total_s", "compile_total_s")
+    assert row["trace_lower_total_s"] == pytest.approx(sum(p["trace_lower_s"] for p in programs.values()))
+    assert row["compile_total_s"] == pytest.approx(sum(p["compile_s"] for p in programs.values()))
+
+
 def test_compile_time_cold_then_warm_over_one_fresh_cache(tmp_path):
     # A stand-in for `ddpg-jax train` that writes what `run.drive` writes (summary.json, one
     # metrics line) and one entry into $DDPG_JAX_CACHE; the real CLI takes ~1 min per process here.
