@@ -1,20 +1,37 @@
-"""`ddpg-jax` command line (tyro). Exit codes: 0 done, 2 bad input, 3 non-finite values, 1 otherwise."""
+"""`ddpg-jax` command line (tyro): every command's arguments and its `cmd_*`.
+
+Exit codes: 0 done, 2 bad input (one line on stderr, before anything compiles), 3 non-finite values
+(the last good checkpoint kept), 1 otherwise. The commands are thin: the work is in `ddpg_jax.host`.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
+from pathlib import Path
 from typing import Annotated, Literal
 
+import jax
 import tyro
 
-from ddpg_jax import xla_flags
-from ddpg_jax.config import ConfigError
+import envs
+from ddpg_jax.config import ConfigError, MBConfig
+from ddpg_jax.host import evaluate, planner, report, score, sweep, xla_flags
+from ddpg_jax.host.driver import train_run
+from ddpg_jax.host.logger import NonFiniteError
+from ddpg_jax.host.overrides import apply_sets
+from ddpg_jax.host.presets import make_preset
+from ddpg_jax.host.rundir import write_json
+
+Repeated = Annotated[list[str], tyro.conf.UseAppendAction]
+
+# Training ----------------------------------------------------------------------------------------
 
 
 @dataclasses.dataclass
-class Train:
-    """Train one agent on one task and write a run directory."""
+class Recipe:
+    """What `train` and `sweep` share: the task, the agent, the recipe and its overrides."""
 
     env: str = "cartpole_swingup"
     """Task id (see `ddpg-jax envs`)."""
@@ -22,67 +39,42 @@ class Train:
     """Agent."""
     preset: Literal["paper", "fast", "td3"] = "fast"
     """Recipe: paper (Lillicrap et al. 2015 exactly), fast (tuned for GPU wall-clock), td3."""
-    seed: int = 0
-    """PRNG seed; the same seed gives the same run."""
+    set: Repeated = dataclasses.field(default_factory=list)
+    """Override a Config or HParams field: --set KEY=VALUE (repeatable; `train --help` lists them)."""
     total_steps: int | None = None
-    """Environment steps (default: the preset's)."""
-    num_envs: int | None = None
-    """Parallel environments (default: the preset's)."""
-    out: str = "runs/latest"
-    """Run directory."""
-    set: Annotated[list[str], tyro.conf.UseAppendAction] = dataclasses.field(default_factory=list)
-    """Override a Config or HParams field: --set KEY=VALUE (repeatable)."""
+    """Environment steps per run (default: the preset's)."""
     overwrite: bool = False
-    """Replace an existing run directory."""
+    """Replace an existing run or sweep directory."""
     no_progress: bool = False
     """Hide the progress bar."""
     deterministic: bool = False
     """GPU: make XLA's reductions deterministic (--xla_gpu_deterministic_ops); slower. CPU is always."""
     model_based: bool = False
     """NAF with model-based acceleration (Gu et al. 2016, Alg. 2): imagination rollouts on a fitted
-    TVLG or a global NN (model=nn); options via --set (model, imagination_steps, tvlg_prior,
-    ilqg_exploration, mb_policy_prob, nn_width, nn_updates, ...)."""
+    TVLG or a global NN (model=nn); its options (`config.MBConfig`: model, imagination_steps,
+    tvlg_prior, ilqg_exploration, nn_width, …) go in --set, and in --grid as static keys."""
 
 
 @dataclasses.dataclass
-class Envs:
-    """List the registered tasks with observation/action sizes, episode length and control dt."""
+class Train(Recipe):
+    """Train one agent on one task and write a run directory."""
 
-    load: bool = False
-    """Load every task to print its sizes (slow); by default only the names are listed."""
+    seed: int = 0
+    """PRNG seed; the same seed gives the same run."""
+    num_envs: int | None = None
+    """Parallel environments (default: the preset's)."""
+    out: str = "runs/latest"
+    """Run directory."""
 
 
-def _config_from(args: Train):
-    """(Config, HParams, model-based options or None) from the preset and the overrides."""
-    from ddpg_jax.config import apply_overrides, make_preset
-
+def cmd_train(args: Train) -> int:
     cfg, hp = make_preset(args.preset, args.env, args.algo)
     sets = list(args.set)
     if args.total_steps is not None:
         sets.append(f"total_steps={args.total_steps}")
     if args.num_envs is not None:
         sets.append(f"num_envs={args.num_envs}")
-    mb = None
-    if args.model_based:
-        from ddpg_jax.imagination import MBConfig, apply_mb_overrides
-
-        mbcfg, sets = apply_mb_overrides(MBConfig(), sets)
-        mb = mbcfg.to_dict()
-    cfg, hp = apply_overrides(cfg, hp, sets)
-    return cfg, hp, mb
-
-
-def set_deterministic() -> None:
-    """Ask XLA for deterministic GPU kernels; must run before JAX initialises its backend."""
-    xla_flags.add(xla_flags.GPU_DETERMINISTIC)
-
-
-def cmd_train(args: Train) -> int:
-    from ddpg_jax.run import train_run
-
-    if args.deterministic:
-        set_deterministic()
-    cfg, hp, mb = _config_from(args)
+    cfg, hp, mb = apply_sets(cfg, hp, MBConfig() if args.model_based else None, sets)
     result = train_run(
         cfg, hp, seed=args.seed, out=args.out, overwrite=args.overwrite, progress=not args.no_progress, mb=mb
     )
@@ -98,9 +90,204 @@ def cmd_train(args: Train) -> int:
     return 0
 
 
-def cmd_envs(args: Envs) -> int:
-    import envs
+@dataclasses.dataclass
+class SweepArgs(Recipe):
+    """Run seeds × a hyperparameter grid as vmapped compiled programs."""
 
+    seeds: int = 4
+    """Seeds 0 … N-1 for every grid point."""
+    grid: Repeated = dataclasses.field(default_factory=list)
+    """A swept key: --grid KEY=V1,V2,… (repeatable; traced keys share one compile)."""
+    out: str = "runs/sweep"
+    """Sweep directory."""
+    memory_limit_gb: float | None = None
+    """Device memory the sweep may use (default: what the device reports, or 70% of free RAM)."""
+
+
+def cmd_sweep(args: SweepArgs) -> int:
+    sets = list(args.set) + ([f"total_steps={args.total_steps}"] if args.total_steps is not None else [])
+    result = sweep.run_sweep(
+        env=args.env,
+        algo=args.algo,
+        preset=args.preset,
+        seeds=args.seeds,
+        out=args.out,
+        grid=list(args.grid),
+        sets=sets,
+        model_based=args.model_based,
+        overwrite=args.overwrite,
+        memory_limit_gb=args.memory_limit_gb,
+        progress=not args.no_progress,
+        record=dataclasses.asdict(args),
+    )
+    print(f"{result['runs']} runs in {result['groups']} compiled group(s); sweep directory: {result['dir']}")
+    for entry in result["index"]:
+        s = entry["summary"]
+        print(
+            f"  {entry['label']:40s} seed {entry['seed']:3d}  final {s['final_eval_return']:8.1f}  "
+            f"best {s['best_eval_return']:8.1f}"
+        )
+    return 0
+
+
+@dataclasses.dataclass
+class ResumeArgs:
+    """Continue a run or a sweep from its last checkpoint."""
+
+    dir: tyro.conf.Positional[str]
+    """Run or sweep directory."""
+    total_steps: int | None = None
+    """Train each run to this many env steps (default: the recorded total)."""
+    no_progress: bool = False
+    """Hide the progress bar."""
+
+
+def cmd_resume(args: ResumeArgs) -> int:
+    result = sweep.resume(args.dir, total_steps=args.total_steps, progress=not args.no_progress)
+    if result["sweep"]:
+        print(f"resumed sweep {args.dir} ({len(result['summaries'])} runs)")
+    else:
+        s = result["summaries"][0]
+        print(
+            f"final eval return {s['final_eval_return']:.1f} after {s['env_steps']} env steps; "
+            f"run directory {args.dir}"
+        )
+    return 0
+
+
+# Evaluating and scoring --------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class EvalArgs:
+    """Evaluate the deterministic policy of a run's last checkpoint on fresh episodes."""
+
+    dir: tyro.conf.Positional[str]
+    """Run directory (of `train`, or one run of a sweep)."""
+    episodes: int = 20
+    """Evaluation episodes, run in parallel."""
+    seed: int = 12345
+    """Seed of the evaluation episodes' initial states."""
+
+
+def cmd_eval(args: EvalArgs) -> int:
+    result = evaluate.evaluate_run(args.dir, args.episodes, args.seed)
+    mean, std, n = result["mean"], result["std"], result["episodes"]
+    print(
+        f"checkpoint at env step {result['checkpoint_step']}: return {mean:.1f} ± {std:.1f} over {n} episodes"
+    )
+    print(json.dumps({k: v for k, v in result.items() if k != "returns"}))
+    return 0
+
+
+@dataclasses.dataclass
+class PlanArgs:
+    """iLQG MPC on the true model of a task, and the random policy: the normalised score's 1 and 0."""
+
+    env: str = "pendulum_swingup"
+    """Task id (see `ddpg-jax envs`)."""
+    episodes: int = 16
+    """Planner episodes (run together, vmapped)."""
+    random_episodes: int = 100
+    """Random-policy episodes."""
+    out: str = "runs/anchors"
+    """Directory to write anchors.json into."""
+    steps: int | None = None
+    """Control steps per episode (default: the task's episode length; shorter only for tests)."""
+    seed: int = 0
+    """PRNG seed of the initial states and random actions."""
+
+
+def cmd_plan(args: PlanArgs) -> int:
+    if args.episodes < 1 or args.random_episodes < 1:
+        raise ConfigError(f"episodes={args.episodes}, random_episodes={args.random_episodes}; expected >= 1")
+    if args.steps is not None and args.steps < 1:
+        raise ConfigError(f"steps={args.steps}; expected >= 1")
+    try:
+        env = envs.make(args.env)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    record = planner.plan_anchors(
+        env, args.episodes, jax.random.key(args.seed), random_episodes=args.random_episodes, steps=args.steps
+    )
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "anchors.json"
+    write_json(path, {"format": planner.ANCHORS_FORMAT, "tasks": {env.spec.name: record}})
+    p, r = record["planner"], record["random"]
+    print(
+        f"{env.spec.name}: iLQG {p['mean']:.1f} ± {p['std']:.1f} ({p['episodes']} episodes), random "
+        f"{r['mean']:.1f} ± {r['std']:.1f} ({r['episodes']}), {record['episode_steps']} steps, "
+        f"{p['wall_seconds_per_control_step'] * 1e3:.1f} ms per control step on {record['device']}"
+    )
+    print(f"wrote {path}")
+    return 0
+
+
+@dataclasses.dataclass
+class ScoreArgs:
+    """Normalised scores (R − R_random) / (R_iLQG − R_random) of run or sweep directories, per task."""
+
+    dirs: tyro.conf.Positional[list[str]]
+    """Run directories, or directories holding run directories at any depth (sweeps)."""
+    anchors: Repeated = dataclasses.field(default_factory=list)
+    """Anchors file or directory (repeatable; default benchmarks/anchors/)."""
+    json: bool = False
+    """Print the per-run and per-task scores as JSON instead of the table."""
+
+
+def cmd_score(args: ScoreArgs) -> int:
+    anchors = score.load_anchors(args.anchors or [score.DEFAULT_ANCHORS])
+    result = score.score_runs(score.find_runs(args.dirs), anchors)
+    print(json.dumps(result, indent=2, sort_keys=True) if args.json else score.format_table(result))
+    return 0
+
+
+@dataclasses.dataclass
+class ReportArgs:
+    """Summarise a run or a sweep directory: statistics over seeds with bootstrap CIs, learning curves."""
+
+    dir: tyro.conf.Positional[str]
+    """Run directory, or a sweep directory holding run directories (any depth)."""
+    out: str | None = None
+    """Where report.md, report.json and plots/ go (default: DIR)."""
+    n_boot: int = 2000
+    """Bootstrap resamples per confidence interval."""
+    seed: int = 0
+    """Seed of the bootstrap's numpy Generator (the report is deterministic for a given seed)."""
+    no_plots: bool = False
+    """Skip the learning-curve PNGs."""
+
+
+def cmd_report(args: ReportArgs) -> int:
+    if args.n_boot < 0:
+        raise ConfigError("--n-boot must be >= 0")
+    try:
+        result, markdown = report.make_report(
+            args.dir, args.out, n_boot=args.n_boot, seed=args.seed, plots=not args.no_plots
+        )
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    print(markdown, end="")
+    out = Path(args.out) if args.out is not None else Path(args.dir)
+    print(
+        f"wrote {out / 'report.md'}, {out / 'report.json'} and {len(result['plots'])} plots", file=sys.stderr
+    )
+    return 0
+
+
+# Tasks --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Envs:
+    """List the registered tasks with observation/action sizes, episode length and control dt."""
+
+    load: bool = False
+    """Load every task to print its sizes (slow); by default only the names are listed."""
+
+
+def cmd_envs(args: Envs) -> int:
     for name in envs.names():
         if args.load or not name.startswith(("playground/", "brax/")):
             try:
@@ -112,26 +299,16 @@ def cmd_envs(args: Envs) -> int:
     return 0
 
 
-def _commands() -> dict:
-    from ddpg_jax.evaluate import EvalArgs, cmd_eval
-    from ddpg_jax.planner import PlanArgs, cmd_plan
-    from ddpg_jax.report import ReportArgs, cmd_report
-    from ddpg_jax.score import ScoreArgs, cmd_score
-    from ddpg_jax.sweep import ResumeArgs, SweepArgs, cmd_resume, cmd_sweep
-
-    return {
-        "train": (Train, cmd_train),
-        "sweep": (SweepArgs, cmd_sweep),
-        "resume": (ResumeArgs, cmd_resume),
-        "eval": (EvalArgs, cmd_eval),
-        "envs": (Envs, cmd_envs),
-        "plan": (PlanArgs, cmd_plan),
-        "score": (ScoreArgs, cmd_score),
-        "report": (ReportArgs, cmd_report),
-    }
-
-
-COMMANDS = _commands()
+COMMANDS = {
+    "train": (Train, cmd_train),
+    "sweep": (SweepArgs, cmd_sweep),
+    "resume": (ResumeArgs, cmd_resume),
+    "eval": (EvalArgs, cmd_eval),
+    "envs": (Envs, cmd_envs),
+    "plan": (PlanArgs, cmd_plan),
+    "score": (ScoreArgs, cmd_score),
+    "report": (ReportArgs, cmd_report),
+}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -140,18 +317,16 @@ def main(argv: list[str] | None = None) -> int:
     parsers = {name: cls for name, (cls, _) in COMMANDS.items()}
     args = tyro.extras.subcommand_cli_from_dict(parsers, args=argv, prog="ddpg-jax")
     handler = next(fn for cls, fn in COMMANDS.values() if isinstance(args, cls))
+    if getattr(args, "deterministic", False):
+        xla_flags.add(xla_flags.GPU_DETERMINISTIC)  # before the backend starts: the run has not yet
     try:
         return handler(args)
     except ConfigError as err:
         print(f"ddpg-jax: error: {err}", file=sys.stderr)
         return 2
-    except Exception as err:  # noqa: BLE001 - map the run's own failure modes to exit codes
-        from ddpg_jax.run import NonFiniteError
-
-        if isinstance(err, NonFiniteError):
-            print(f"ddpg-jax: stopped: {err}", file=sys.stderr)
-            return 3
-        raise
+    except NonFiniteError as err:
+        print(f"ddpg-jax: stopped: {err}", file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":

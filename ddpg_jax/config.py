@@ -1,14 +1,16 @@
-"""Static `Config`, traced `HParams`, the presets, and eager validation.
+"""Static `Config` and `MBConfig`, traced `HParams`, and their eager validation.
 
 Two kinds of configuration (DESIGN.md):
 
-* `Config` is frozen and **static**: anything that changes a shape or a loop length. Changing it
-  recompiles. It is validated in Python before anything is traced.
+* `Config` (the trainer) and `MBConfig` (model-based NAF's plug-in) are frozen and **static**:
+  anything that changes a shape, a loop length or the program. Changing a field recompiles. Choice
+  fields are checked when the dataclass is built; `validate` checks the rest in Python before
+  anything is traced.
 * `HParams` is a NamedTuple of scalars that are **traced**: sweeps vmap over it and changing it never
   recompiles.
 
-A preset is a function `(env, algo) -> (Config, HParams)`; `--set KEY=VALUE` then overrides single
-fields of either, by name.
+Presets (`paper`, `fast`, `td3`) and the `--set` / `--grid` parser live with the host
+(`ddpg_jax.host.presets`, `ddpg_jax.host.overrides`).
 """
 
 from __future__ import annotations
@@ -20,10 +22,15 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from ddpg_jax.types import ArrayLike
+
 ALGOS = ("ddpg", "td3", "naf")
 NORMS = ("batch", "layer", "none")
 NOISES = ("ou", "gaussian", "none")
 PRESETS = ("paper", "fast", "td3")
+MODELS = ("tvlg", "nn")
+ILQG_MODELS = ("fitted", "true")
+ILQG_COSTS = ("shaped", "reward")
 
 
 class ConfigError(ValueError):
@@ -81,6 +88,9 @@ class Config:
     episode_length: int = 0
     """Override the task's episode length (0: the task's own)."""
 
+    def __post_init__(self) -> None:
+        _check_choices(self, algo=ALGOS, norm=NORMS, noise=NOISES)
+
     # Derived sizes ---------------------------------------------------------------------------
     @property
     def steps_per_chunk(self) -> int:
@@ -103,18 +113,29 @@ class Config:
 class HParams(NamedTuple):
     """Traced hyperparameters: scalars (or `[R]` arrays when vmapped over a sweep's runs)."""
 
-    actor_lr: Any = 1e-4
-    critic_lr: Any = 1e-3
-    critic_weight_decay: Any = 1e-2
-    gamma: Any = 0.99
-    tau: Any = 1e-3
-    noise_sigma: Any = 0.2
-    noise_theta: Any = 0.15
-    target_noise: Any = 0.2
-    target_noise_clip: Any = 0.5
-    mb_policy_prob: Any = 0.5
+    actor_lr: ArrayLike = 1e-4
+    """Adam step size of the actor (DDPG/TD3)."""
+    critic_lr: ArrayLike = 1e-3
+    """Adam step size of the critic(s), and of NAF's network."""
+    critic_weight_decay: ArrayLike = 1e-2
+    """λ of the L2 penalty λ·½Σ‖W‖² on the critic's kernels (the DDPG paper's 1e-2)."""
+    gamma: ArrayLike = 0.99
+    """Discount γ."""
+    tau: ArrayLike = 1e-3
+    """Target networks θ' ← τθ + (1 − τ)θ'."""
+    noise_sigma: ArrayLike = 0.2
+    """Exploration scale: OU σ, or the Gaussian std (and model-based NAF's imagination noise)."""
+    noise_theta: ArrayLike = 0.15
+    """OU mean reversion θ."""
+    target_noise: ArrayLike = 0.2
+    """TD3: std of the target policy smoothing noise."""
+    target_noise_clip: ArrayLike = 0.5
+    """TD3: the smoothing noise is clipped to ±this."""
+    mb_policy_prob: ArrayLike = 0.5
     """Model-based NAF with iLQG exploration: p, the probability that an episode follows the NAF
     policy rather than the iLQG controller (Gu et al. 2016, Alg. 2); unused otherwise."""
+    mb_nn_lr: ArrayLike = 1e-3
+    """Model-based NAF with `MBConfig.model="nn"`: Adam step size of the learned dynamics model."""
 
     def as_arrays(self) -> HParams:
         return HParams(*(jnp.asarray(v, jnp.float32) for v in self))
@@ -123,173 +144,81 @@ class HParams(NamedTuple):
         return {k: float(np.asarray(v)) for k, v in self._asdict().items()}
 
 
+@dataclasses.dataclass(frozen=True)
+class MBConfig:
+    """Static settings of model-based NAF (Gu et al. 2016, Alg. 2; `ddpg_jax.model_based`).
+
+    Changing a field recompiles. p (`HParams.mb_policy_prob`), the NN model's learning rate
+    (`HParams.mb_nn_lr`) and the imagination noise (`HParams.noise_sigma`) are traced instead.
+    """
+
+    imagination: bool = True
+    """Imagination rollouts under the learned model (`model`) into the fictional replay R_f."""
+    imagination_steps: int = 10
+    """l: steps per imagination rollout; also the ratio of imagined to real updates (I·l : I)."""
+    imagination_every: int = 1
+    """m: iterations (vectorised env steps) between two batches of imagination rollouts."""
+    imagination_rollouts: int = 0
+    """Rollouts per batch; 0: m·E (one rollout per env step, the paper's m rollouts every m steps)."""
+    imagination_episodes: int = -1
+    """Imagination stops once this many env episodes (all envs, warmup included) ended; -1: never."""
+    imagination_capacity: int = 100_000
+    """Transitions R_f holds."""
+    imagination_sample: bool = False
+    """Imagined next states sampled from the TVLG's N(F z + f, Σ) (True) or its mean (False); TVLG only."""
+    tvlg_ridge: float = 1e-6
+    """Ridge on the [x; u] block of each step's joint covariance (`dynamics.fit_tvlg`)."""
+    tvlg_prior: bool = False
+    """Pooled Gaussian prior over B ∪ B_old (`dynamics.fit_prior`, K = 1); use when E ≲ n + m + 1."""
+    tvlg_prior_weight: float = 1.0
+    """w, the prior's weight in pseudo-episodes."""
+    ilqg_exploration: bool = False
+    """After each refit, one iLQG step gives a TVLG controller that an episode follows w.p. 1 − p."""
+    ilqg_model: str = "fitted"
+    """iLQG on the "fitted" model (`model`; the NN linearised by jacfwd), or on the "true" env.model
+    (model-guided exploration)."""
+    ilqg_noise_scale: float = 1.0
+    """c: the controller's action covariance is c · Q̃_uu⁻¹."""
+    ilqg_cost: str = "shaped"
+    """iLQG's cost: "shaped", the planner's cost for the task over the episode
+    (`control.costs.SETTINGS`: a smooth shaping such as reacher's finger-to-target distance, plus
+    −reward where its weight is nonzero; −reward alone for a task without an entry), or "reward",
+    −reward alone (zero gradient wherever the reward is flat)."""
+    model: str = "tvlg"
+    """Dynamics for imagination and for iLQG on the "fitted" model: "tvlg" (refitted per batch of
+    episodes) or "nn" (one global MLP trained online on all real transitions: the paper's -NN)."""
+    nn_width: int = 200
+    """NN model: units in each hidden ReLU layer."""
+    nn_layers: int = 2
+    """NN model: hidden layers."""
+    nn_updates: int = 1
+    """NN model: Adam steps per loop iteration (warmup included), each on `batch_size` transitions."""
+    nn_capacity: int = 0
+    """NN model: real (x, u, x') transitions kept for its training; 0: `replay_capacity`."""
+
+    def __post_init__(self) -> None:
+        _check_choices(self, model=MODELS, ilqg_model=ILQG_MODELS, ilqg_cost=ILQG_COSTS)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _check_choices(obj: Any, **choices: tuple[str, ...]) -> None:
+    """One-line `ConfigError` when a choice field holds a value outside its choices."""
+    for name, allowed in choices.items():
+        value = getattr(obj, name)
+        if value not in allowed:
+            raise ConfigError(f"{name}={value!r}; choose one of {', '.join(allowed)}")
+
+
 CONFIG_KEYS = tuple(f.name for f in dataclasses.fields(Config))
 HPARAM_KEYS = HParams._fields
-
-
-# Presets ------------------------------------------------------------------------------------------
-
-
-def paper(env: str, algo: str = "ddpg") -> tuple[Config, HParams]:
-    """Lillicrap et al. 2015, §7 ("Experiment details"), exactly.
-
-    400-300 ReLU, Adam 1e-4 / 1e-3, critic L2 1e-2, gamma 0.99, tau 0.001, minibatch 64, replay 1e6,
-    batch norm, OU(theta 0.15, sigma 0.2), one env and one update per env step.
-    """
-    cfg = Config(
-        env=env,
-        algo=algo,
-        preset="paper",
-        total_steps=1_000_000,
-        num_envs=1,
-        batch_size=64,
-        replay_capacity=1_000_000,
-        warmup_steps=10_000,
-        updates_per_step=1,
-        norm="batch",
-        noise="ou",
-        eval_every=10_000,
-        eval_episodes=10,
-    )
-    return cfg, HParams()
-
-
-def fast(env: str, algo: str = "ddpg") -> tuple[Config, HParams]:
-    """Tuned for wall-clock on one GPU: many envs, layer norm, Gaussian noise, UTD 1/8.
-
-    Chosen by measurement on an H100 (benchmarks/RESULTS.md): on cartpole_swingup the update kernel
-    runs at ~5 K updates/s whatever the env count, so env steps/s grow with num_envs at a fixed
-    update-to-data ratio; 128 envs × 16 updates per step reached return 800 after 245 K env steps,
-    13 s of training. The same preset is the default CPU job (`make train`).
-    """
-    cfg = Config(
-        env=env,
-        algo=algo,
-        preset="fast",
-        total_steps=300_000,
-        num_envs=128,
-        batch_size=256,
-        replay_capacity=1_000_000,
-        warmup_steps=5_000,
-        updates_per_step=16,
-        actor_hidden=(256, 256),
-        critic_hidden=(256, 256),
-        norm="layer",
-        noise="gaussian",
-        eval_every=10_000,
-        eval_episodes=8,
-    )
-    # Learning rates 1e-3 and tau 0.01: on the CPU default job (150 K steps, seed 0) these reached
-    # 689 where 3e-4 / 0.005 (the setting of the GPU rows in RESULTS.md) peaked at 237.
-    hp = HParams(actor_lr=1e-3, critic_lr=1e-3, critic_weight_decay=0.0, tau=1e-2, noise_sigma=0.2)
-    return cfg, hp
-
-
-def td3(env: str, algo: str = "td3") -> tuple[Config, HParams]:
-    """Fujimoto et al. 2018: twin critics, target policy smoothing, delayed actor updates.
-
-    The TD3 paper's settings: 400-300, Adam 1e-3 for both, batch 100, tau 0.005, Gaussian exploration
-    sigma 0.1, target noise 0.2 clipped at 0.5, policy delay 2, no batch norm, no weight decay.
-    """
-    cfg = Config(
-        env=env,
-        algo="td3",
-        preset="td3",
-        total_steps=1_000_000,
-        num_envs=1,
-        batch_size=100,
-        replay_capacity=1_000_000,
-        warmup_steps=10_000,
-        updates_per_step=1,
-        norm="none",
-        noise="gaussian",
-        twin_critics=True,
-        policy_delay=2,
-        target_smoothing=True,
-        eval_every=10_000,
-        eval_episodes=10,
-    )
-    hp = HParams(actor_lr=1e-3, critic_lr=1e-3, critic_weight_decay=0.0, tau=5e-3, noise_sigma=0.1)
-    return cfg, hp
-
-
-_PRESETS = {"paper": paper, "fast": fast, "td3": td3}
-
-
-def make_preset(preset: str, env: str, algo: str) -> tuple[Config, HParams]:
-    """Return the preset's (Config, HParams) for `env` and `algo`; TD3 switches get set for td3."""
-    if preset not in _PRESETS:
-        raise ConfigError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
-    if algo not in ALGOS:
-        raise ConfigError(f"unknown algo {algo!r}; choose one of {', '.join(ALGOS)}")
-    cfg, hp = _PRESETS[preset](env, algo)
-    cfg = dataclasses.replace(cfg, algo=algo)
-    if algo == "naf" and preset == "paper":
-        from ddpg_jax import naf  # local: naf imports config
-
-        over = naf.paper_defaults()
-        cfg = dataclasses.replace(cfg, **{k: v for k, v in over.items() if k in CONFIG_KEYS})
-        hp = hp._replace(**{k: v for k, v in over.items() if k in HPARAM_KEYS})
-    if algo == "td3" and preset != "td3":
-        cfg = dataclasses.replace(cfg, twin_critics=True, policy_delay=2, target_smoothing=True)
-    return cfg, hp
-
-
-# Overrides and validation --------------------------------------------------------------------------
-
-
-def _parse_value(key: str, text: str, current: Any) -> Any:
-    try:
-        if isinstance(current, bool):
-            if text.lower() in ("1", "true", "yes", "on"):
-                return True
-            if text.lower() in ("0", "false", "no", "off"):
-                return False
-            raise ValueError
-        if isinstance(current, int):
-            return int(float(text)) if float(text).is_integer() else int(text)
-        if isinstance(current, float):
-            return float(text)
-        if isinstance(current, tuple):
-            return tuple(int(v) for v in text.replace("x", ",").split(",") if v)
-        return text
-    except ValueError:
-        kind = type(current).__name__
-        raise ConfigError(f"--set {key}={text}: expected a value of type {kind}") from None
-
-
-def apply_overrides(cfg: Config, hp: HParams, items: list[str] | dict[str, str]) -> tuple[Config, HParams]:
-    """Apply `KEY=VALUE` overrides to the static config or the traced hyperparameters."""
-    pairs = items.items() if isinstance(items, dict) else [_split_item(i) for i in items]
-    cfg_updates: dict[str, Any] = {}
-    hp_updates: dict[str, Any] = {}
-    for key, text in pairs:
-        key = key.replace("-", "_")
-        if key in HPARAM_KEYS:
-            hp_updates[key] = _parse_value(key, str(text), 0.0)
-        elif key in CONFIG_KEYS:
-            cfg_updates[key] = _parse_value(key, str(text), getattr(cfg, key))
-        else:
-            allowed = ", ".join(sorted(CONFIG_KEYS + HPARAM_KEYS))
-            raise ConfigError(f"unknown key {key!r} in --set; allowed: {allowed}")
-    return dataclasses.replace(cfg, **cfg_updates), hp._replace(**hp_updates)
-
-
-def _split_item(item: str) -> tuple[str, str]:
-    if "=" not in item:
-        raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
-    key, value = item.split("=", 1)
-    return key.strip(), value.strip()
+MB_KEYS = tuple(f.name for f in dataclasses.fields(MBConfig))
 
 
 def validate(cfg: Config, hp: HParams) -> None:
     """Raise `ConfigError` (one line) for anything that cannot run. Call before tracing."""
-    if cfg.algo not in ALGOS:
-        raise ConfigError(f"algo={cfg.algo!r}; choose one of {', '.join(ALGOS)}")
-    if cfg.norm not in NORMS:
-        raise ConfigError(f"norm={cfg.norm!r}; choose one of {', '.join(NORMS)}")
-    if cfg.noise not in NOISES:
-        raise ConfigError(f"noise={cfg.noise!r}; choose one of {', '.join(NOISES)}")
+    _check_choices(cfg, algo=ALGOS, norm=NORMS, noise=NOISES)
     for name in (
         "total_steps",
         "num_envs",
@@ -341,3 +270,4 @@ def validate(cfg: Config, hp: HParams) -> None:
     bad("target_noise", values["target_noise"] >= 0, "[0, inf)")
     bad("target_noise_clip", values["target_noise_clip"] >= 0, "[0, inf)")
     bad("mb_policy_prob", (values["mb_policy_prob"] >= 0) & (values["mb_policy_prob"] <= 1), "[0, 1]")
+    bad("mb_nn_lr", values["mb_nn_lr"] > 0, "(0, inf)")

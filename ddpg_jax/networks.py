@@ -1,4 +1,4 @@
-"""Flax modules for the deterministic actor and the Q critic (Lillicrap et al. 2015, §7).
+"""Flax modules: the deterministic actor, the Q critic (Lillicrap et al. 2015, §7) and the MLP tower.
 
 * Actor μ(s): MLP with ReLU, tanh output so actions lie in [-1, 1].
 * Critic Q(s, a): the action enters at the second hidden layer.
@@ -17,6 +17,7 @@ Batch norm runs on batch statistics when `train=True` (gradient steps) and on ru
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -59,8 +60,36 @@ def make_norm(kind: str, train: bool, name: str) -> nn.Module | None:
     return None
 
 
+def mlp(x: jax.Array, features: int, hidden: Sequence[int], norm: str, train: bool) -> jax.Array:
+    """The tower shared by the actor and NAF's heads, built inside the calling module's scope:
+    [batch norm on the input] → (Dense → norm → ReLU) per hidden width → Dense(features), the last
+    layer with the paper's U[-3e-3, 3e-3] initialisation. Submodules are named `bn_in`, `dense_i`,
+    `norm_i` and `out` (checkpoints rely on these names). x: [..., F] -> [..., features]."""
+    if norm == "batch":
+        x = make_norm("batch", train, "bn_in")(x)
+    for i, width in enumerate(hidden):
+        x = Dense(width, name=f"dense_{i}")(x)
+        layer_norm = make_norm(norm, train, f"norm_{i}")
+        if layer_norm is not None:
+            x = layer_norm(x)
+        x = nn.relu(x)
+    return Dense(features, final=True, name="out")(x)
+
+
+class MLP(nn.Module):
+    """`mlp` as a module (NAF's value, μ and L heads).  obs: [..., O] -> [..., features]."""
+
+    features: int
+    hidden: tuple[int, ...] = (200, 200)
+    norm: str = "batch"
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, train: bool = False) -> jax.Array:
+        return mlp(obs, self.features, self.hidden, self.norm, train)
+
+
 class Actor(nn.Module):
-    """μ(s) ∈ [-1, 1]^A.  obs: [..., O] -> action [..., A]."""
+    """μ(s) = tanh(mlp(s)) ∈ [-1, 1]^A.  obs: [..., O] -> action [..., A]."""
 
     act_dim: int
     hidden: tuple[int, ...] = (400, 300)
@@ -68,16 +97,7 @@ class Actor(nn.Module):
 
     @nn.compact
     def __call__(self, obs: jax.Array, train: bool = False) -> jax.Array:
-        x = obs
-        if self.norm == "batch":
-            x = make_norm("batch", train, "bn_in")(x)
-        for i, width in enumerate(self.hidden):
-            x = Dense(width, name=f"dense_{i}")(x)
-            norm = make_norm(self.norm, train, f"norm_{i}")
-            if norm is not None:
-                x = norm(x)
-            x = nn.relu(x)
-        return jnp.tanh(Dense(self.act_dim, final=True, name="out")(x))
+        return jnp.tanh(mlp(obs, self.act_dim, self.hidden, self.norm, train))
 
 
 class Critic(nn.Module):
@@ -107,3 +127,12 @@ class Critic(nn.Module):
                 x = nn.LayerNorm(name=f"norm_{i}")(x)
             x = nn.relu(x)
         return Dense(1, final=True, name="out")(x)[..., 0]
+
+
+def apply_train(module: nn.Module, variables: dict, *args: jax.Array) -> tuple[Any, dict]:
+    """`module` in training mode (`train=True`): returns (output, variables with the batch-norm
+    statistics it updated; the same variables when it has none)."""
+    if "batch_stats" not in variables:
+        return module.apply(variables, *args, train=True), variables
+    out, updates = module.apply(variables, *args, train=True, mutable=["batch_stats"])
+    return out, {**variables, "batch_stats": updates["batch_stats"]}

@@ -1,4 +1,4 @@
-"""Adam with a traced learning rate, shared by the agents.
+"""Optimisers and target-network updates shared by the agents and the learned dynamics model.
 
 The learning rate is a hyperparameter inside the optimiser state (`optax.inject_hyperparams`),
 overwritten from `HParams` on every update, so that it is traced — sweepable without recompiling —
@@ -7,6 +7,8 @@ state leaves they would be batched under a sweep's vmap and round differently fr
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -25,3 +27,16 @@ def with_lr(opt_state: optax.OptState, lr: jax.Array) -> optax.OptState:
     hyper = dict(opt_state.hyperparams)
     hyper["learning_rate"] = jnp.asarray(lr, jnp.float32)
     return opt_state._replace(hyperparams=hyper)
+
+
+def soft_update(target: Any, online: Any, tau: jax.Array) -> Any:
+    """θ' ← τ·θ + (1 − τ)·θ' on every leaf (parameters and batch statistics alike); Lillicrap et al.
+    2015, Alg. 1, with τ in optax's sense (`optax.incremental_update`)."""
+    return jax.tree.map(lambda t, o: tau * o + (1.0 - tau) * t, target, online)
+
+
+def l2_penalty(params: Any) -> jax.Array:
+    """½ Σ ‖W‖² over the dense kernels (not biases, not norm scales): the DDPG paper's L2 weight decay
+    (Lillicrap et al. 2015, §7), added to a loss with the traced weight `hp.critic_weight_decay`."""
+    leaves = jax.tree_util.tree_leaves_with_path(params)
+    return sum(0.5 * jnp.sum(jnp.square(w)) for path, w in leaves if getattr(path[-1], "key", "") == "kernel")

@@ -1,6 +1,7 @@
-"""The compiled training loop: env steps, replay inserts and updates inside one `lax.scan`.
+"""The one training loop: env steps, replay inserts and updates inside one `lax.scan`.
 
-`make_train(cfg, env)` returns a `Trainer` of pure functions over a `TrainState` carry:
+`make_train(cfg, env, agent=None, plugin=None)` returns a `Trainer` of pure functions over a
+`TrainState` carry:
 
     state = trainer.init(key, hp)                 # agent, replay, envs, noise, keys, counters
     state = trainer.warmup(state, hp)             # cfg.warmup_steps of uniformly random actions
@@ -10,8 +11,13 @@
     final, history = trainer.train(key, hp)       # all of the above, as one function
 
 Every function is pure, so `jax.jit` compiles each once per `Config` and `jax.vmap` batches them over
-seeds and traced hyperparameters. The host driver (`run.py`) calls `chunk` and `evaluate` in turn
-and does what only the host can between them.
+seeds and traced hyperparameters. The host driver (`ddpg_jax.host.driver`) calls `chunk` and
+`evaluate` in turn and does what only the host can between them.
+
+A `Plugin` extends the loop without forking it: pure hooks that may replace the exploration
+action, observe each collected step and run extra updates, with their own state in
+`TrainState.ext`. Model-based NAF (`ddpg_jax.model_based`) is one. Without a plug-in the loop
+calls nothing of it and `ext` is None.
 """
 
 from __future__ import annotations
@@ -26,7 +32,12 @@ from ddpg_jax import agents
 from ddpg_jax.config import Config, HParams
 from ddpg_jax.noise import NoiseParams, make_noise
 from ddpg_jax.replay import StepBatch, make_replay
-from ddpg_jax.types import Metrics, Transition
+from ddpg_jax.types import Agent, Metrics, Transition
+
+RUN_AXIS = "runs"
+"""Name of the run axis: the host vmaps runs with `axis_name=RUN_AXIS` (the mesh axis is named so
+too), which lets a plug-in take a `lax.cond` branch once for all runs (`model_based.branch`)."""
+PLUGIN_STREAM = 0x504C  # fold_in constant naming the plug-in's key stream at init ("PL")
 
 
 class TrainState(NamedTuple):
@@ -36,10 +47,38 @@ class TrainState(NamedTuple):
     replay: Any  # replay.ReplayState
     env: Any  # envs.EnvState, leaves [E, ...]
     noise: Any  # noise state, [E, A]
-    key: jax.Array  # training randomness: actions, noise, minibatches
+    key: jax.Array  # training randomness: actions, noise, minibatches, the plug-in's hooks
     eval_key: jax.Array  # evaluation randomness only, so evaluating never changes training
     iteration: jax.Array  # [] int32, vectorised env steps taken (env steps = iteration · E)
     episode_return: jax.Array  # [E] running undiscounted return of the current episodes
+    ext: Any = None  # the plug-in's state; None without one
+
+
+class Plugin(NamedTuple):
+    """Hooks the loop calls at fixed points of each iteration; pure, jittable, vmappable.
+
+    `learning` (a Python bool) is False during warm-up (uniformly random actions, no agent
+    updates) and True in the training chunks. Each hook gets a key of its own.
+
+    Attributes:
+        init: `(key, hp) -> ext`, the plug-in's initial state.
+        act: `(state, action [E, A], key, hp) -> (action [E, A], Metrics)`: may replace the
+            exploration action chosen for `state.env.obs` (learning iterations only).
+        observe: `(before, action, after, key, hp, *, learning) -> (ext, Metrics)`: sees the
+            step from `before` (TrainState) to `after` (envs stepped, replay written) and
+            returns its new state (after.ext is still the old one).
+        update: `(state, key, hp, *, learning) -> (agent state, ext, Metrics)`: extra work after
+            the step and before the loop's own `cfg.updates_per_step` updates (e.g. imagination
+            rollouts and the updates on them).
+        reduce: `(per-iteration Metrics [K, ...], state) -> Metrics`: the chunk's values of the
+            plug-in's metrics, from those its hooks returned over the chunk's K iterations.
+    """
+
+    init: Callable[[jax.Array, HParams], Any]
+    act: Callable[..., tuple[jax.Array, Metrics]]
+    observe: Callable[..., tuple[Any, Metrics]]
+    update: Callable[..., tuple[Any, Any, Metrics]]
+    reduce: Callable[[Metrics, TrainState], Metrics]
 
 
 class Trainer(NamedTuple):
@@ -49,22 +88,29 @@ class Trainer(NamedTuple):
     evaluate: Callable[[TrainState, HParams], tuple[TrainState, Metrics]]
     train: Callable[[jax.Array, HParams], tuple[TrainState, Metrics]]
     cfg: Config
+    agent: Agent
 
 
-def _episode_length(cfg: Config, env: Any) -> int:
+def episode_length(cfg: Config, env: Any) -> int:
+    """The episode length the loop runs: `cfg.episode_length`, or the task's own when that is 0."""
     return cfg.episode_length or env.spec.episode_length
 
 
-def make_train(cfg: Config, env: Any, *, updates: bool = True) -> Trainer:
+def make_train(
+    cfg: Config, env: Any, agent: Agent | None = None, plugin: Plugin | None = None, *, updates: bool = True
+) -> Trainer:
     """Build the training functions for one static `Config` and one task.
 
     Args:
       cfg: static configuration (validated by the caller with `config.validate`).
       env: an `envs.Env` (its `episode_length` should already match `cfg.episode_length`).
+      agent: the algorithm (`types.Agent`); default the registry's for `cfg.algo`.
+      plugin: hooks that extend the loop (`Plugin`), e.g. `model_based.make_plugin`; None: none.
       updates: False switches gradient updates off (collection-only, for benchmarks).
     """
     spec = env.spec
-    agent = agents.get(cfg.algo)
+    agent = agents.get(cfg.algo) if agent is None else agent
+    agent_cfg = agent.configure(cfg)
     num_envs, act_dim = cfg.num_envs, spec.act_dim
     replay = make_replay(
         capacity=cfg.replay_capacity,
@@ -72,16 +118,19 @@ def make_train(cfg: Config, env: Any, *, updates: bool = True) -> Trainer:
         obs_dim=spec.obs_dim,
         act_dim=act_dim,
         batch_size=cfg.batch_size,
-        episode_length=_episode_length(cfg, env),
+        episode_length=episode_length(cfg, env),
     )
     noise = make_noise(cfg.noise, act_dim)
     reset_envs = jax.vmap(env.reset)
     step_envs = jax.vmap(env.step)
+    # Keys split per iteration: the plug-in's comes last and only when there is one, so the plain
+    # loop's streams do not depend on plug-ins existing.
+    extra = 0 if plugin is None else 1
 
     def init(key: jax.Array, hp: HParams) -> TrainState:
         agent_key, env_key, train_key, eval_key = jax.random.split(key, 4)
-        return TrainState(
-            agent=agent.init(agent_key, spec, cfg, hp),
+        state = TrainState(
+            agent=agent.init(agent_key, spec, agent_cfg, hp),
             replay=replay.init(),
             env=reset_envs(jax.random.split(env_key, num_envs)),
             noise=noise.init(num_envs),
@@ -90,11 +139,14 @@ def make_train(cfg: Config, env: Any, *, updates: bool = True) -> Trainer:
             iteration=jnp.zeros((), jnp.int32),
             episode_return=jnp.zeros((num_envs,), jnp.float32),
         )
+        if plugin is not None:
+            state = state._replace(ext=plugin.init(jax.random.fold_in(key, PLUGIN_STREAM), hp))
+        return state
 
     def collect(state: TrainState, action: jax.Array, noise_state: Any) -> tuple[TrainState, Metrics]:
         """Step all envs with `action` [E, A], insert into replay, track finished episodes."""
         env_state = step_envs(state.env, action)
-        batch, stats, episode_return = record_step(state.env.obs, action, env_state, state.episode_return)
+        batch, stats, episode_return = _record_step(state.env.obs, action, env_state, state.episode_return)
         state = state._replace(
             replay=replay.add(state.replay, batch),
             env=env_state,
@@ -104,44 +156,66 @@ def make_train(cfg: Config, env: Any, *, updates: bool = True) -> Trainer:
         )
         return state, stats
 
+    def extend(before, action, after, key, hp, *, learning: bool) -> tuple[TrainState, Metrics]:
+        """The plug-in's observe and update hooks on the step from `before` to `after`."""
+        observe_key, update_key = jax.random.split(key)
+        ext, seen = plugin.observe(before, action, after, observe_key, hp, learning=learning)
+        agent_state, ext, extra_metrics = plugin.update(
+            after._replace(ext=ext), update_key, hp, learning=learning
+        )
+        return after._replace(agent=agent_state, ext=ext), {**seen, **extra_metrics}
+
     def warmup(state: TrainState, hp: HParams) -> TrainState:
         def one(state: TrainState, _) -> tuple[TrainState, None]:
-            key, act_key = jax.random.split(state.key)
+            key, act_key, *ext_key = jax.random.split(state.key, 2 + extra)
             action = jax.random.uniform(act_key, (num_envs, act_dim), minval=-1.0, maxval=1.0)
-            state, _ = collect(state._replace(key=key), action, state.noise)
-            return state, None
+            after, _ = collect(state._replace(key=key), action, state.noise)
+            if plugin is not None:
+                after, _ = extend(state, action, after, ext_key[0], hp, learning=False)
+            return after, None
 
         state, _ = jax.lax.scan(one, state, None, length=cfg.warmup_iterations)
         return state
 
-    def learn(agent_state: Any, replay_state: Any, key: jax.Array, hp: HParams) -> tuple[Any, Metrics]:
-        def one(agent_state: Any, sample_key: jax.Array) -> tuple[Any, Metrics]:
-            batch: Transition = replay.sample(replay_state, sample_key)
-            return agent.update(agent_state, batch, hp)
-
-        agent_state, metrics = jax.lax.scan(one, agent_state, jax.random.split(key, cfg.updates_per_step))
-        return agent_state, _mean_update_metrics(metrics)
-
-    def iteration(state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
-        key, noise_key, learn_key = jax.random.split(state.key, 3)
+    def iteration(state: TrainState, hp: HParams) -> tuple[TrainState, tuple[Metrics, Metrics]]:
+        key, noise_key, learn_key, *ext_key = jax.random.split(state.key, 3 + extra)
         noise_params = NoiseParams(sigma=hp.noise_sigma, theta=hp.noise_theta)
         eps, noise_state = noise.sample(state.noise, noise_key, noise_params)
         action = agent.explore(state.agent, state.env.obs, eps)
-        state, stats = collect(state._replace(key=key), action, noise_state)
+        ext_stats: Metrics = {}
+        if plugin is not None:
+            act_key, ext_key = jax.random.split(ext_key[0])
+            action, ext_stats = plugin.act(state, action, act_key, hp)
+        after, stats = collect(state._replace(key=key), action, noise_state)
+        if plugin is not None:
+            after, more = extend(state, action, after, ext_key, hp, learning=True)
+            ext_stats = {**ext_stats, **more}
         if updates:
-            agent_state, metrics = learn(state.agent, state.replay, learn_key, hp)
-            state = state._replace(agent=agent_state)
+            agent_state, metrics = run_updates(
+                agent,
+                after.agent,
+                lambda k: replay.sample(after.replay, k),
+                learn_key,
+                cfg.updates_per_step,
+                hp,
+            )
+            after = after._replace(agent=agent_state)
             stats = {**stats, **metrics}
-        return state, stats
+        return after, (stats, ext_stats)
 
     def chunk(state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
-        state, per_iter = jax.lax.scan(lambda s, _: iteration(s, hp), state, None, length=cfg.steps_per_chunk)
-        return state, _reduce_chunk(per_iter, state)
+        state, (per_iter, ext_per_iter) = jax.lax.scan(
+            lambda s, _: iteration(s, hp), state, None, length=cfg.steps_per_chunk
+        )
+        out = _reduce_chunk(per_iter, state)
+        if plugin is not None:
+            out.update(plugin.reduce(ext_per_iter, state))
+        return state, out
 
     def evaluate(state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
         eval_key, episodes_key = jax.random.split(state.eval_key)
         metrics = evaluate_policy(
-            env, agent, state.agent, episodes_key, cfg.eval_episodes, hp, _episode_length(cfg, env)
+            env, agent, state.agent, episodes_key, cfg.eval_episodes, hp, episode_length(cfg, env)
         )
         return state._replace(eval_key=eval_key), metrics
 
@@ -155,16 +229,36 @@ def make_train(cfg: Config, env: Any, *, updates: bool = True) -> Trainer:
 
         return jax.lax.scan(one_chunk, state, None, length=cfg.num_chunks)
 
-    return Trainer(init=init, warmup=warmup, chunk=chunk, evaluate=evaluate, train=train, cfg=cfg)
+    return Trainer(
+        init=init, warmup=warmup, chunk=chunk, evaluate=evaluate, train=train, cfg=cfg, agent=agent
+    )
 
 
-def record_step(
+def run_updates(
+    agent: Agent,
+    agent_state: Any,
+    sample: Callable[[jax.Array], Transition],
+    key: jax.Array,
+    count: int,
+    hp: HParams,
+) -> tuple[Any, Metrics]:
+    """`count` (static) agent updates in a `lax.scan`, each on `sample(key_i)` with `key` split
+    `count` ways; returns the state and the updates' mean metrics (`losses/*`)."""
+
+    def one(agent_state: Any, sample_key: jax.Array) -> tuple[Any, Metrics]:
+        return agent.update(agent_state, sample(sample_key), hp)
+
+    agent_state, metrics = jax.lax.scan(one, agent_state, jax.random.split(key, count))
+    return agent_state, _mean_update_metrics(metrics)
+
+
+def _record_step(
     obs: jax.Array, action: jax.Array, env_state: Any, episode_return: jax.Array
 ) -> tuple[StepBatch, Metrics, jax.Array]:
     """What one vectorised env step from `obs` [E, O] with `action` [E, A] leaves behind: the replay
     record (termination cuts the bootstrap, truncation keeps it and carries the pre-reset
     observation), the chunk's episode counters, and the running returns [E] (reset where an episode
-    ended). Shared by the plain and the model-based loops."""
+    ended)."""
     done = env_state.terminated | env_state.truncated
     batch = StepBatch(
         obs=obs,
@@ -186,14 +280,17 @@ def record_step(
 
 def _mean_update_metrics(metrics: Metrics) -> Metrics:
     """Average per-update metrics [U] to one value; the actor loss only over steps that moved it."""
-    out = {k: jnp.mean(v) for k, v in metrics.items() if k != "losses/actor_updated"}
+    out = {k: jnp.mean(v) for k, v in metrics.items()}
     if "losses/actor_updated" in metrics:
-        moved = metrics["losses/actor_updated"]
-        out["losses/actor_loss"] = jnp.sum(metrics["losses/actor_loss"] * moved) / jnp.maximum(
-            jnp.sum(moved), 1
-        )
-        out["losses/actor_updated"] = jnp.sum(moved)
+        out["losses/actor_loss"] = _moved_mean(metrics)
+        out["losses/actor_updated"] = jnp.sum(metrics["losses/actor_updated"])
     return out
+
+
+def _moved_mean(metrics: Metrics) -> jax.Array:
+    """The actor loss averaged over the updates that moved the actor (TD3 delays it)."""
+    moved = metrics["losses/actor_updated"]
+    return jnp.sum(metrics["losses/actor_loss"] * moved) / jnp.maximum(jnp.sum(moved), 1)
 
 
 def _reduce_chunk(per_iter: Metrics, state: TrainState) -> Metrics:
@@ -202,10 +299,7 @@ def _reduce_chunk(per_iter: Metrics, state: TrainState) -> Metrics:
     for k, v in per_iter.items():
         out[k] = jnp.sum(v) if k in ("charts/episodic_return_sum", "charts/episodes") else jnp.mean(v)
     if "losses/actor_updated" in per_iter:
-        moved = per_iter["losses/actor_updated"]
-        out["losses/actor_loss"] = jnp.sum(per_iter["losses/actor_loss"] * moved) / jnp.maximum(
-            jnp.sum(moved), 1
-        )
+        out["losses/actor_loss"] = _moved_mean(per_iter)
         del out["losses/actor_updated"]
     out["health/params_finite"] = all_finite(state.agent).astype(jnp.float32)
     out["charts/iteration"] = state.iteration.astype(jnp.float32)
@@ -219,7 +313,7 @@ def all_finite(tree: Any) -> jax.Array:
 
 
 def evaluate_policy(
-    env: Any, agent: Any, agent_state: Any, key: jax.Array, episodes: int, hp: HParams, episode_length: int
+    env: Any, agent: Agent, agent_state: Any, key: jax.Array, episodes: int, hp: HParams, episode_length: int
 ) -> Metrics:
     """Run `episodes` episodes of the deterministic policy on fresh eval envs, all in parallel.
 

@@ -14,10 +14,10 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 from probes import Probe  # noqa: E402
 
-import ddpg_jax.run  # noqa: E402
+import ddpg_jax.host.driver  # noqa: E402
 from ddpg_jax import cli  # noqa: E402
 
 if __name__ == "__main__":
     spec = json.loads(sys.argv[1])
-    ddpg_jax.run.make_env = lambda cfg: Probe(spec["probe"])
+    ddpg_jax.host.driver.make_env = lambda cfg: Probe(spec["probe"])
     sys.exit(cli.main(spec["argv"]))

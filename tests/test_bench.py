@@ -22,7 +22,7 @@ sys.path.insert(0, str(ROOT))  # `experiments` is a top-level package of the rep
 
 from probes import Probe  # noqa: E402
 
-import ddpg_jax.run  # noqa: E402
+import ddpg_jax.host.driver  # noqa: E402
 from experiments.bench import compile_time, kernel, memory, peers  # noqa: E402
 from experiments.bench import run as bench_run  # noqa: E402
 
@@ -31,7 +31,7 @@ TESTS = Path(__file__).parent
 
 @pytest.fixture
 def probe_env(monkeypatch):
-    monkeypatch.setattr(ddpg_jax.run, "make_env", lambda cfg: Probe("constant"))
+    monkeypatch.setattr(ddpg_jax.host.driver, "make_env", lambda cfg: Probe("constant"))
 
 
 def rows_of(path: Path) -> tuple[dict, list[dict]]:
@@ -208,7 +208,7 @@ def test_naf_mb_tiny_runs_every_variant_and_plots(tmp_path, monkeypatch):
     from experiments.bench import naf_mb
 
     T = 10
-    monkeypatch.setattr(ddpg_jax.run, "make_env", lambda cfg: linear_env(T))
+    monkeypatch.setattr(ddpg_jax.host.driver, "make_env", lambda cfg: linear_env(T))
     out, js, png = tmp_path / "mb", tmp_path / "mb.json", tmp_path / "mb.png"
     argv = ["--tiny", "--tasks", "linear", "--episode-length", str(T), "--out", str(out)]
     assert naf_mb.main([*argv, "--json", str(js), "--plot", str(png)]) == 0
@@ -243,7 +243,7 @@ def test_planner_bench_rows_and_anchors_match_the_planner(tmp_path, monkeypatch)
     from test_imagination import linear_env
 
     import envs
-    from ddpg_jax import planner, score
+    from ddpg_jax.host import planner, score
     from experiments.bench import planner as planner_bench
 
     T = 12

@@ -12,7 +12,7 @@ import pytest
 
 from ddpg_jax import ddpg
 from ddpg_jax.config import Config, HParams
-from ddpg_jax.run import program_width
+from ddpg_jax.host.driver import program_width
 from ddpg_jax.types import Transition
 
 SPEC = types.SimpleNamespace(obs_dim=2, act_dim=1)
@@ -157,7 +157,7 @@ def test_jit_equals_no_jit_and_traces_once():
 
 def test_no_target_network_uses_online_networks():
     cfg, hp, state = tiny(target_network=False)
-    assert not state.static.target_network
+    assert not state.static.config.target_network
     # perturb the stored targets: with the ablation they must not matter
     state = state.replace(critic_target=jax.tree.map(lambda x: x + 1.0, state.critic_target))
     b = batch()
@@ -246,7 +246,7 @@ def test_config_dataclass_is_hashable():
 def test_scanned_updates_inside_a_vmap_are_bitwise_equal_to_the_solo_run(algo, norm):
     """Seed k inside a width-3 vmap gives the bits of seed k alone, run as `run.drive` runs it: a
     program of `run.program_width(1)` runs (on CPU two: the run and a discarded copy), with the XLA
-    flags of `ddpg_jax.xla_flags` (set by conftest as by the CLI). 4 scanned Adam updates: the pattern
+    flags of `ddpg_jax.host.xla_flags` (set by conftest as by the CLI). 4 scanned Adam updates: the pattern
     where XLA's CPU fusion emitters differed in the last bits before those flags, and where a width-1
     program (its run axis simplified away) still differs with layer norm or twin critics."""
     extra = dict(twin_critics=True, policy_delay=2, target_smoothing=True) if algo == "td3" else {}

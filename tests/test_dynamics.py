@@ -15,6 +15,7 @@ import pytest
 from jax.scipy.stats import multivariate_normal
 
 from ddpg_jax import dynamics, ilqg
+from ddpg_jax.control import tvlg
 
 N_X, N_U, T_SYS = 3, 2, 5
 P = N_X + N_U
@@ -264,7 +265,7 @@ def test_gmm_prior_em():
     np.testing.assert_allclose(p2.means[order], centres, atol=0.1)
     np.testing.assert_allclose(p2.covs[order], np.broadcast_to(0.25 * np.eye(d), (2, d, d)), atol=0.05)
     # Collapsed at a time step whose samples lie in cluster 0: the prior is that component.
-    mu0, S0 = dynamics._collapse(p2, jnp.asarray(Zc[labels][:10], jnp.float32))
+    mu0, S0 = tvlg._collapse(p2, jnp.asarray(Zc[labels][:10], jnp.float32))
     np.testing.assert_allclose(mu0, centres[0], atol=0.1)
 
 

@@ -24,10 +24,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ddpg_jax import ilqg, imagination
-from ddpg_jax.checkpoint import Checkpointer
-from ddpg_jax.config import Config, ConfigError, HParams
-from ddpg_jax.imagination import MBConfig, make_model_nn, make_train_mb
+from ddpg_jax import ilqg
+from ddpg_jax.config import Config, ConfigError, HParams, MBConfig
+from ddpg_jax.host import rundir
+from ddpg_jax.host.checkpoint import Checkpointer
+from ddpg_jax.host.overrides import apply_sets
+from ddpg_jax.model_based import make_model_nn, make_train_mb
 from ddpg_jax.replay import make_flat_replay
 from ddpg_jax.train import make_train
 from envs.core import Env, EnvSpec, make_model
@@ -97,7 +99,7 @@ def short_run():
     )
     trainer = make_train_mb(cfg, mbcfg, env)
     state = jax.jit(trainer.warmup)(jax.jit(trainer.init)(jax.random.key(0), HP), HP)
-    assert int(state.mb.refits) == 2
+    assert int(state.ext.refits) == 2
     warm = state
     state, metrics = jax.jit(trainer.chunk)(state, HP)
     return env, cfg, mbcfg, warm, state, metrics
@@ -105,7 +107,7 @@ def short_run():
 
 def test_fitted_model_is_true_model_at_each_time_index(short_run):
     _, _, _, _, state, _ = short_run
-    tv = state.mb.tvlg
+    tv = state.ext.tvlg
     F = np.asarray(tv.F)
     np.testing.assert_allclose(F[:, :2, :2], np.broadcast_to(A, (T_SHORT, 2, 2)), atol=2e-3)
     np.testing.assert_allclose(F[:, :2, 3:], np.broadcast_to(B, (T_SHORT, 2, 2)), atol=2e-3)
@@ -115,14 +117,14 @@ def test_fitted_model_is_true_model_at_each_time_index(short_run):
     np.testing.assert_allclose(np.asarray(tv.f)[:, 2] + F[:, 2, 2] * t, t + 1, atol=2e-3)
     # B_old holds the states by time index: k = t everywhere, and the last refit's batch ended at T.
     np.testing.assert_allclose(
-        np.asarray(state.mb.X_old)[:, :, 2],
+        np.asarray(state.ext.X_old)[:, :, 2],
         np.broadcast_to(np.arange(T_SHORT + 1)[:, None], (T_SHORT + 1, 8)),
     )
 
 
 def test_imagined_transitions_equal_real_ones(short_run):
     env, _, _, _, state, _ = short_run
-    mb = state.mb
+    mb = state.ext
     n = int(mb.imagined_added)
     assert n == 9 * 8 * ELL  # 9 iterations on, K = m·E = 8 rollouts of l steps each
     items = make_flat_replay(4096, 64, obs_dim=3, act_dim=2).get(mb.fictional, jnp.arange(n))
@@ -151,18 +153,18 @@ def test_update_ratio_is_l_to_one(short_run):
     I = cfg.updates_per_step  # noqa: E741
     iters = cfg.steps_per_chunk
     assert iters == 20
-    assert int(warm.mb.real_updates) == 0 and int(warm.mb.imagined_updates) == 0
-    assert int(state.mb.real_updates) == I * iters
-    assert int(state.mb.imagined_updates) == I * ELL * 9  # I·l per iteration while imagination is on
+    assert int(warm.ext.real_updates) == 0 and int(warm.ext.imagined_updates) == 0
+    assert int(state.ext.real_updates) == I * iters
+    assert int(state.ext.imagined_updates) == I * ELL * 9  # I·l per iteration while imagination is on
     assert int(state.agent.step) == I * iters + I * ELL * 9
     assert float(metrics["imagination/on"]) == pytest.approx(9 / 20)
     assert float(metrics["health/episodes_aligned"]) == 1.0
-    assert int(state.mb.episodes) == 32
+    assert int(state.ext.episodes) == 32
 
 
 def test_in_loop_ilqg_on_fitted_equals_true_model(short_run):
     env, _, _, _, state, _ = short_run
-    mb = state.mb
+    mb = state.ext
     T = T_SHORT
 
     def cost(x, u, t):
@@ -203,18 +205,18 @@ def test_a_failed_ilqg_step_is_not_followed():
     hp = HP._replace(mb_policy_prob=jnp.float32(0.0))
     state = jax.jit(trainer.warmup)(jax.jit(trainer.init)(jax.random.key(0), hp), hp)
     state, metrics = jax.jit(trainer.chunk)(state, hp)
-    assert int(state.mb.refits) == 4 and not np.all(np.isfinite(np.asarray(state.mb.ctrl.K)))
+    assert int(state.ext.refits) == 4 and not np.all(np.isfinite(np.asarray(state.ext.ctrl.K)))
     # The chunk's two batches: the first under warmup's unplanned (zero, finite) controller, which
     # nobody follows; the second under refit 3's NaN one, which all 8 envs would follow at p = 0.
     assert float(metrics["mb/controller_finite"]) == 0.5 and float(metrics["mb/ilqg_fraction"]) == 0.0
-    assert not np.any(state.mb.use_ilqg)
+    assert not np.any(state.ext.use_ilqg)
     assert float(metrics["health/params_finite"]) == 1.0
-    for leaf in jax.tree.leaves((state.replay, state.mb.X, state.mb.U, state.env.physics)):
+    for leaf in jax.tree.leaves((state.replay, state.ext.X, state.ext.U, state.env.physics)):
         if jnp.issubdtype(leaf.dtype, jnp.floating):
             assert np.all(np.isfinite(np.asarray(leaf)))
 
 
-def test_refuses_terminating_and_misconfigured():
+def test_refuses_terminating_and_misconfigured(tmp_path):
     env = linear_env(10)
     cfg = base_cfg(10)
     term = dataclasses.replace(env, spec=dataclasses.replace(env.spec, name="brax/hopper", source="brax"))
@@ -224,15 +226,21 @@ def test_refuses_terminating_and_misconfigured():
         make_train_mb(dataclasses.replace(cfg, algo="ddpg"), MBConfig(), env)
     with pytest.raises(ConfigError, match="imagination_steps"):
         make_train_mb(cfg, MBConfig(imagination_steps=11), env)
-    mb, rest = imagination.apply_mb_overrides(
-        MBConfig(), ["imagination_steps=5", "tau=0.1", "ilqg-exploration=on"]
+    cfg2, hp, mb = apply_sets(
+        cfg, HParams(), MBConfig(), ["imagination_steps=5", "tau=0.1", "ilqg-exploration=on"]
     )
-    assert mb.imagination_steps == 5 and mb.ilqg_exploration and rest == ["tau=0.1"]
-    mb, rest = imagination.apply_mb_overrides(
-        MBConfig(), ["model=nn", "nn_width=64", "nn-lr=3e-4", "nn_updates=4", "nn_capacity=1e5"]
+    assert mb.imagination_steps == 5 and mb.ilqg_exploration and hp.tau == 0.1 and cfg2 == cfg
+    _, hp, mb = apply_sets(
+        cfg,
+        HParams(),
+        MBConfig(),
+        ["model=nn", "nn_width=64", "mb-nn-lr=3e-4", "nn_updates=4", "nn_capacity=1e5"],
     )
-    assert (mb.model, mb.nn_width, mb.nn_lr, mb.nn_updates, mb.nn_capacity) == ("nn", 64, 3e-4, 4, 100_000)
-    assert rest == []
+    assert (mb.model, mb.nn_width, hp.mb_nn_lr, mb.nn_updates, mb.nn_capacity) == ("nn", 64, 3e-4, 4, 100_000)
+    with pytest.raises(
+        ConfigError, match="imagination_steps=5: a model-based option; it needs --model-based"
+    ):
+        apply_sets(cfg, HParams(), None, ["imagination_steps=5"])
     with pytest.raises(ConfigError, match="model='mlp'"):
         make_train_mb(cfg, MBConfig(model="mlp"), env)
     with pytest.raises(ConfigError, match="deterministic"):
@@ -244,11 +252,15 @@ def test_refuses_terminating_and_misconfigured():
     with pytest.raises(ConfigError, match="ilqg_cost='quadratic'"):
         make_train_mb(cfg, MBConfig(ilqg_cost="quadratic"), env)
     from ddpg_jax.config import validate
-    from ddpg_jax.run import build_trainer
 
+    run = tmp_path / "run"
+    run.mkdir()
+    rundir.write_config(run, cfg, HParams(), 0, mb=MBConfig())
+    record = json.loads((run / "config.json").read_text())
+    record["model_based"]["policy_prob"] = 0.5  # a record from before p became HParams.mb_policy_prob
+    (run / "config.json").write_text(json.dumps(record))
     with pytest.raises(ConfigError, match=r"model-based options \['policy_prob'\] are not MBConfig fields"):
-        build_trainer(cfg, env, {**MBConfig().to_dict(), "policy_prob": 0.5})
-
+        rundir.read_config(run)
     with pytest.raises(ConfigError, match=r"mb_policy_prob=1.5; must be in \[0, 1\]"):
         validate(cfg, HP._replace(mb_policy_prob=1.5))
 
@@ -279,7 +291,6 @@ NN_CFG = MBConfig(
     model="nn",
     nn_width=32,
     nn_updates=8,
-    nn_lr=3e-3,
     nn_capacity=2048,
     imagination_steps=5,
     imagination_capacity=4096,
@@ -287,6 +298,9 @@ NN_CFG = MBConfig(
     ilqg_model="true",
     ilqg_noise_scale=0.0,  # the controller's mean action: its transitions can be recognised exactly
 )
+
+
+NN_HP = HP._replace(mb_nn_lr=jnp.float32(3e-3))
 
 
 @pytest.fixture(scope="module")
@@ -305,9 +319,9 @@ def nn_run():
 
     start = jax.jit(lambda key, hp: trainer.warmup(trainer.init(key, hp), hp))
     step = jax.jit(one_chunk)
-    states, metrics = [start(jax.random.key(5), HP)], []
+    states, metrics = [start(jax.random.key(5), NN_HP)], []
     for _ in range(CHUNKS_NN):
-        state, m = step(states[-1], HP)
+        state, m = step(states[-1], NN_HP)
         states.append(state)
         metrics.append(jax.device_get(m))
     return env, cfg, trainer, step, states, metrics
@@ -332,7 +346,7 @@ def test_nn_model_trains_online_and_drives_imagination(nn_run):
     loss = [float(m["losses/model_loss"]) for m in metrics]
     print("model loss per chunk", loss)
     assert loss[-1] < loss[0] / 2 and loss[-1] < 0.01
-    mb = states[-1].mb
+    mb = states[-1].ext
     # Adam steps: 8 per iteration from the first iteration D holds a minibatch of 64, i.e. from warmup
     # iteration 8 (8 envs × 8) — 13 of the 20 warmup iterations — then all 40 learning iterations.
     assert int(mb.nn_updates) == 8 * (13 + 40) == int(metrics[-1]["mb/nn_updates"])
@@ -377,10 +391,10 @@ def test_model_guided_exploration_follows_true_model_ilqg(nn_run):
     """
     _, _, _, _, states, _ = nn_run
     warm_rows = WARMUP_BATCHES * T_NN
-    assert not np.any(states[0].mb.use_ilqg)
+    assert not np.any(states[0].ext.use_ilqg)
     followed, policy = [], []
     for c in range(1, CHUNKS_NN):
-        ctrl, follow = states[c].mb.ctrl, np.asarray(states[c].mb.use_ilqg)
+        ctrl, follow = states[c].ext.ctrl, np.asarray(states[c].ext.use_ilqg)
         assert 0 < follow.sum() < 8
         replay = states[c + 1].replay
         rows = slice(warm_rows + c * T_NN, warm_rows + (c + 1) * T_NN)
@@ -429,7 +443,7 @@ def test_resume_from_checkpoint_equals_uninterrupted(nn_run, tmp_path):
     try:
         ckpt.save(k, states[k], {"chunks_done": k})
         ckpt.wait()
-        abstract = jax.eval_shape(trainer.init, jax.random.key(0), HP)
+        abstract = jax.eval_shape(trainer.init, jax.random.key(0), NN_HP)
         state, meta = ckpt.restore(abstract)
     finally:
         ckpt.close()
@@ -439,7 +453,7 @@ def test_resume_from_checkpoint_equals_uninterrupted(nn_run, tmp_path):
     for a, b in zip(leaves(state), leaves(states[k]), strict=True):
         np.testing.assert_array_equal(a, b)
     for c in range(k, CHUNKS_NN):
-        state, m = step(state, HP)
+        state, m = step(state, NN_HP)
         m = jax.device_get(m)
         assert m.keys() == metrics[c].keys()
         for key in m:
@@ -472,21 +486,21 @@ SWEEP_SETS = [
 
 
 def test_model_based_sweep_grid_over_static_and_traced_keys_and_resume(tmp_path, monkeypatch):
-    import ddpg_jax.run
-    from ddpg_jax import sweep
+    import ddpg_jax.host.driver
+    from ddpg_jax.host import sweep
 
-    monkeypatch.setattr(ddpg_jax.run, "make_env", lambda cfg: linear_env(T_SWEEP))
-    args = sweep.SweepArgs(
+    monkeypatch.setattr(ddpg_jax.host.driver, "make_env", lambda cfg: linear_env(T_SWEEP))
+    result = sweep.run_sweep(
         env="linear",
         algo="naf",
+        preset="fast",
         seeds=2,
         model_based=True,
-        set=SWEEP_SETS,
+        sets=SWEEP_SETS,
         grid=["imagination_steps=2,4", "mb_policy_prob=0.0,1.0"],
-        out=str(tmp_path / "s"),
-        no_progress=True,
+        out=tmp_path / "s",
+        progress=False,
     )
-    result = sweep.run_sweep(args)
     # imagination_steps is static (a compile per value), p is traced (vmapped with the seeds)
     assert result["runs"] == 8 and result["groups"] == 2
     record = json.loads((tmp_path / "s" / "sweep.json").read_text())
@@ -504,10 +518,8 @@ def test_model_based_sweep_grid_over_static_and_traced_keys_and_resume(tmp_path,
         # policy: warmup runs no iLQG) and none at p = 1.
         assert last["mb/ilqg_fraction"] == (1.0 if p == 0.0 else 0.0)
     # resume rebuilds the model-based programs from config.json and continues both groups
-    code = sweep.cmd_resume(
-        sweep.ResumeArgs(str(tmp_path / "s"), total_steps=8 * 8 * T_SWEEP, no_progress=True)
-    )
-    assert code == 0
+    resumed = sweep.resume(tmp_path / "s", total_steps=8 * 8 * T_SWEEP, progress=False)
+    assert resumed["sweep"] and len(resumed["summaries"]) == 8
     for entry in result["index"]:
         text = (tmp_path / "s" / entry["dir"] / "metrics.jsonl").read_text()
         assert json.loads(text.splitlines()[-1])["step"] == 8 * 8 * T_SWEEP
@@ -515,9 +527,8 @@ def test_model_based_sweep_grid_over_static_and_traced_keys_and_resume(tmp_path,
 
 @pytest.mark.parametrize("grid", ["imagination_steps=2,4", "mb_policy_prob=0.0,1.0"])
 def test_model_based_keys_need_model_based(tmp_path, grid):
-    from ddpg_jax import sweep
+    from ddpg_jax.host import sweep
 
-    args = sweep.SweepArgs(env="linear", algo="naf", grid=[grid], out=str(tmp_path / "s"))
-    with pytest.raises(ConfigError, match="imagination_steps|need --model-based"):
-        sweep.run_sweep(args)
+    with pytest.raises(ConfigError, match="a model-based option; it needs --model-based"):
+        sweep.run_sweep(env="linear", algo="naf", preset="fast", seeds=4, grid=[grid], out=tmp_path / "s")
     assert not (tmp_path / "s").exists()

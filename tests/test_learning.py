@@ -12,23 +12,25 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from ddpg_jax.config import apply_overrides, make_preset, validate
-from ddpg_jax.run import make_env
+from ddpg_jax.config import validate
+from ddpg_jax.host.driver import make_env
+from ddpg_jax.host.overrides import apply_overrides
+from ddpg_jax.host.presets import make_preset
 from ddpg_jax.train import make_train
 
-SMALL = dict(
-    total_steps="30000",
-    num_envs="16",
-    updates_per_step="4",
-    batch_size="128",
-    actor_hidden="64,64",
-    critic_hidden="64,64",
-    warmup_steps="2000",
-    eval_every="4000",
-    eval_episodes="4",
-    episode_length="250",
-    replay_capacity="50000",
-)
+SMALL = [
+    "total_steps=30000",
+    "num_envs=16",
+    "updates_per_step=4",
+    "batch_size=128",
+    "actor_hidden=64,64",
+    "critic_hidden=64,64",
+    "warmup_steps=2000",
+    "eval_every=4000",
+    "eval_episodes=4",
+    "episode_length=250",
+    "replay_capacity=50000",
+]
 
 
 def test_ddpg_fast_learns_cartpole_balance():

@@ -19,12 +19,12 @@ from ddpg_jax.config import CONFIG_KEYS, HPARAM_KEYS, Config, HParams, validate
 from ddpg_jax.train import make_train
 from ddpg_jax.types import Transition
 
-NAFConfig = Config
+TrainConfig = Config
 
 
 def tiny(act_dim=3, obs_dim=4, norm="none", seed=0, scale=0.5, **kw):
     """A small NAF state whose parameters are all N(0, scale²), so V, μ and L are far from trivial."""
-    cfg = NAFConfig(algo="naf", actor_hidden=(8, 8), norm=norm, **kw)
+    cfg = TrainConfig(algo="naf", actor_hidden=(8, 8), norm=norm, **kw)
     hp = HParams(critic_lr=1e-2, critic_weight_decay=0.0, gamma=0.9, tau=0.1).as_arrays()
     spec = types.SimpleNamespace(obs_dim=obs_dim, act_dim=act_dim)
     state = naf.init(jax.random.key(seed), spec, cfg, hp)
@@ -164,15 +164,19 @@ def test_precision_noise_covariance_is_c_times_p_inverse():
 
 def test_precision_noise_switch_threshold_from_env_steps():
     # ⌈300 / 4⌉ − ⌈100 / 4⌉ = 75 − 25 = 50 learning iterations of 5 updates: from update 250.
-    cfg = NAFConfig(num_envs=4, warmup_steps=100, updates_per_step=5, naf_precision_noise_after=300)
+    cfg = TrainConfig(num_envs=4, warmup_steps=100, updates_per_step=5, naf_precision_noise_after=300)
     assert naf.precision_noise_start(cfg) == 250
     assert naf.precision_noise_start(dataclasses.replace(cfg, naf_precision_noise_after=60)) == 0
     assert naf.precision_noise_start(dataclasses.replace(cfg, naf_precision_noise_after=-1)) == -1
 
 
+def with_precision_from(static, start):
+    return dataclasses.replace(static, config=dataclasses.replace(static.config, precision_noise_from=start))
+
+
 def test_explore_switches_to_precision_noise_at_its_step():
     _, _, state = tiny(scale=0.3, naf_precision_noise_after=0)
-    state = state.replace(static=dataclasses.replace(state.static, precision_noise_from=3))
+    state = state.replace(static=with_precision_from(state.static, 3))
     obs = jax.random.uniform(jax.random.key(5), (4, 4), minval=-1, maxval=1)
     eps = 0.05 * jax.random.normal(jax.random.key(6), (4, 3))
     _, mu, L = naf.heads(state, obs)
@@ -183,9 +187,7 @@ def test_explore_switches_to_precision_noise_at_its_step():
     np.testing.assert_allclose(after, jnp.clip(mu + naf.precision_noise(L, eps), -1, 1), atol=1e-6)
     assert np.abs(np.asarray(after - before)).max() > 1e-3
     # off (-1): the plain μ + ε at any step
-    off = state.replace(
-        static=dataclasses.replace(state.static, precision_noise_from=-1), step=jnp.int32(10**6)
-    )
+    off = state.replace(static=with_precision_from(state.static, -1), step=jnp.int32(10**6))
     np.testing.assert_allclose(naf.explore(off, obs, eps), before, atol=1e-6)
     # bounds hold whatever the noise
     assert np.abs(np.asarray(naf.explore(state, obs, 100 * eps))).max() <= 1.0
@@ -302,8 +304,8 @@ def test_jit_equals_no_jit_and_traces_once():
 
 
 def test_registered_and_paper_defaults_are_valid_fields():
-    assert agents.get("naf") is naf
-    over = naf.paper_defaults()
+    assert agents.get("naf") is naf.AGENT and naf.AGENT.update is naf.update
+    over = naf.PAPER_DEFAULTS
     assert set(over) <= set(CONFIG_KEYS) | set(HPARAM_KEYS)
     assert over["updates_per_step"] == 5 and over["actor_hidden"] == (200, 200)
     assert over["critic_lr"] in (1e-4, 1e-3, 1e-2) and over["noise_sigma"] in (0.1, 0.3, 1.0)
@@ -481,7 +483,7 @@ def run_probe(env, **kw):
         eval_episodes=4,
     )
     base.update(kw)
-    cfg = NAFConfig(**base)
+    cfg = TrainConfig(**base)
     hp = HParams(critic_lr=3e-3, critic_weight_decay=0.0, gamma=GAMMA, tau=0.05, noise_sigma=0.3).as_arrays()
     validate(cfg, hp)
     return jax.jit(make_train(cfg, env).train)(jax.random.key(0), hp)
@@ -524,8 +526,8 @@ def test_probe_bandit_optimum_curvature_and_precision_noise():
         assert float(v[0]) == pytest.approx(0.0, abs=0.01)
         assert float(L[0, 0, 0] ** 2) == pytest.approx(2.0, rel=0.02)
         assert float(history["eval/episodic_return"][-1]) > -1e-4
-    assert runs[-1][0].agent.static.precision_noise_from == -1
-    assert runs[1_000][0].agent.static.precision_noise_from == 186
+    assert runs[-1][0].agent.static.config.precision_noise_from == -1
+    assert runs[1_000][0].agent.static.config.precision_noise_from == 186
     (plain, _), (shaped, _) = runs[-1], runs[1_000]
     rows = int(plain.replay.insert)  # 32 warmup + 375 learning rows, no wrap-around
     a_plain = np.asarray(plain.replay.action)[:rows, :, 0]

@@ -1,4 +1,4 @@
-"""iLQG MPC anchors (`ddpg_jax.planner`) and normalised scores (`ddpg_jax.score`)."""
+"""iLQG MPC anchors (`ddpg_jax.host.planner`) and normalised scores (`ddpg_jax.host.score`)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,10 @@ import jax
 import numpy as np
 import pytest
 
-from ddpg_jax import planner, score
-from ddpg_jax.checkpoint import write_json
+from ddpg_jax.config import Config, HParams
+from ddpg_jax.control import costs
+from ddpg_jax.host import planner, rundir, score
+from ddpg_jax.host.rundir import write_json
 
 STEPS = 300  # 6 s of pendulum time (dt 0.02): from hanging the weak motor needs several swings
 EPISODES = 4
@@ -41,9 +43,9 @@ def test_planner_swings_pendulum_up_far_above_random(pendulum, batched):
 def test_batched_episodes_equal_solo(pendulum, batched):
     # Episode i of the batch starts from init(split(key, EPISODES)[i]); rerun it alone via a 1-batch.
     keys = jax.random.split(jax.random.key(1), EPISODES)
-    settings = planner.settings_for("pendulum_swingup")
+    settings = costs.settings_for("pendulum_swingup")
     x0 = jax.vmap(pendulum.model.init)(keys)[1:2]
-    solo, _ = planner._compiled(pendulum, settings, STEPS, x0.shape, x0.dtype)(x0)
+    solo, _ = planner.compiled_episodes(pendulum, settings, STEPS, x0.shape, x0.dtype)(x0)
     np.testing.assert_allclose(float(solo[0]), batched[1], atol=2.0)
 
 
@@ -53,6 +55,7 @@ def test_batched_episodes_equal_solo(pendulum, batched):
 
 def _run(path, env, final, best, seed):
     path.mkdir(parents=True)
+    rundir.write_config(path, Config(env=env), HParams(), seed)
     write_json(
         path / "summary.json",
         {"env": env, "final_eval_return": final, "best_eval_return": best, "seed": seed},
@@ -87,17 +90,10 @@ def test_score_arithmetic_by_hand(tmp_path):
 def _cli(argv, capsys):
     from ddpg_jax import cli
 
-    commands = dict(cli.COMMANDS)
-    commands.setdefault("plan", (planner.PlanArgs, planner.cmd_plan))
-    commands.setdefault("score", (score.ScoreArgs, score.cmd_score))
-    old = cli.COMMANDS
-    cli.COMMANDS = commands
     try:
         code = cli.main(argv)
     except SystemExit as exit:
         code = exit.code
-    finally:
-        cli.COMMANDS = old
     out = capsys.readouterr()
     return code, out.out, out.err.strip()
 

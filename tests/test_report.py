@@ -7,47 +7,49 @@ import json
 import numpy as np
 import pytest
 
-from ddpg_jax import report as rp
+from ddpg_jax import cli
+from ddpg_jax.host import report as rp
+from ddpg_jax.host import rundir, statistics
 
 # IQM ---------------------------------------------------------------------------------------------
 
 
 def test_iqm_multiple_of_four():
     # n=4: each value holds 1/4 of the mass; [0.25, 0.75] covers exactly the 2nd and 3rd -> (2+3)/2.
-    assert rp.iqm([1, 2, 3, 4]) == pytest.approx(2.5)
-    assert rp.iqm([4, 1, 3, 2]) == pytest.approx(2.5)  # order does not matter
+    assert statistics.iqm([1, 2, 3, 4]) == pytest.approx(2.5)
+    assert statistics.iqm([4, 1, 3, 2]) == pytest.approx(2.5)  # order does not matter
     # n=8: the middle four sorted values 3, 4, 5, 100 -> 28; the outliers 0, 1 and 1e6, 1e9 drop out.
-    assert rp.iqm([1e9, 0, 3, 100, 1, 4, 1e6, 5]) == pytest.approx((3 + 4 + 5 + 100) / 4)
+    assert statistics.iqm([1e9, 0, 3, 100, 1, 4, 1e6, 5]) == pytest.approx((3 + 4 + 5 + 100) / 4)
     # Divisible by 4 it is the 25% trimmed mean.
     x = np.random.default_rng(0).normal(size=12)
-    assert rp.iqm(x) == pytest.approx(np.sort(x)[3:9].mean())
+    assert statistics.iqm(x) == pytest.approx(np.sort(x)[3:9].mean())
 
 
 def test_iqm_fractional_weights():
     # n=5: value i holds [(i-1)/5, i/5]. Overlaps with [.25, .75]: x1 [0,.2] -> 0; x2 [.2,.4] -> .15;
     # x3 [.4,.6] -> .2; x4 [.6,.8] -> .15; x5 -> 0. Divided by .5: weights (0, .3, .4, .3, 0).
-    np.testing.assert_allclose(rp.iqm_weights(5), [0, 0.3, 0.4, 0.3, 0], atol=1e-12)
-    assert rp.iqm([10, 20, 30, 40, 1000]) == pytest.approx(0.3 * 20 + 0.4 * 30 + 0.3 * 40)
+    np.testing.assert_allclose(statistics.iqm_weights(5), [0, 0.3, 0.4, 0.3, 0], atol=1e-12)
+    assert statistics.iqm([10, 20, 30, 40, 1000]) == pytest.approx(0.3 * 20 + 0.4 * 30 + 0.3 * 40)
     # n=6: x2 [1/6,2/6] overlaps 2/6-1/4 = 1/12, x3 and x4 fully (1/6 each), x5 1/12.
     # Divided by .5: (0, 1/6, 1/3, 1/3, 1/6, 0).
-    np.testing.assert_allclose(rp.iqm_weights(6), [0, 1 / 6, 1 / 3, 1 / 3, 1 / 6, 0], atol=1e-12)
+    np.testing.assert_allclose(statistics.iqm_weights(6), [0, 1 / 6, 1 / 3, 1 / 3, 1 / 6, 0], atol=1e-12)
     # Sorted: -100, 0, 6, 12, 18, 24 -> 0/6 + 6/3 + 12/3 + 18/6 = 9.
-    assert rp.iqm([0, 6, 12, 18, 24, -100]) == pytest.approx(9.0)
+    assert statistics.iqm([0, 6, 12, 18, 24, -100]) == pytest.approx(9.0)
     # n=3: x1 [0,1/3] overlaps 1/12, x2 all 1/3, x3 1/12 -> (1/6, 2/3, 1/6).
-    np.testing.assert_allclose(rp.iqm_weights(3), [1 / 6, 2 / 3, 1 / 6], atol=1e-12)
-    assert rp.iqm([0, 3, 6]) == pytest.approx(3.0)
-    assert rp.iqm([0, 0, 6]) == pytest.approx(1.0)
+    np.testing.assert_allclose(statistics.iqm_weights(3), [1 / 6, 2 / 3, 1 / 6], atol=1e-12)
+    assert statistics.iqm([0, 3, 6]) == pytest.approx(3.0)
+    assert statistics.iqm([0, 0, 6]) == pytest.approx(1.0)
     # n=1, n=2: the value itself, the plain mean.
-    assert rp.iqm([7.0]) == 7.0
-    assert rp.iqm([1.0, 4.0]) == pytest.approx(2.5)
+    assert statistics.iqm([7.0]) == 7.0
+    assert statistics.iqm([1.0, 4.0]) == pytest.approx(2.5)
     for n in range(1, 20):
-        assert rp.iqm_weights(n).sum() == pytest.approx(1.0)
+        assert statistics.iqm_weights(n).sum() == pytest.approx(1.0)
 
 
 def test_iqm_axis():
     x = np.array([[1, 2, 3, 4], [10, 20, 30, 40]], dtype=float)
-    np.testing.assert_allclose(rp.iqm(x, axis=1), [2.5, 25])
-    np.testing.assert_allclose(rp.iqm(x.T, axis=0), [2.5, 25])
+    np.testing.assert_allclose(statistics.iqm(x, axis=1), [2.5, 25])
+    np.testing.assert_allclose(statistics.iqm(x.T, axis=0), [2.5, 25])
 
 
 # Bootstrap ---------------------------------------------------------------------------------------
@@ -59,7 +61,7 @@ def test_ci_contains_point_and_shrinks(stat):
     widths = []
     for n in (5, 50, 500):
         x = rng.normal(10.0, 2.0, size=n)
-        point, lo, hi = rp.bootstrap_ci(x, stat, n_boot=1000, seed=0)
+        point, lo, hi = statistics.bootstrap_ci(x, stat, n_boot=1000, seed=0)
         assert lo <= point <= hi
         widths.append(hi - lo)
     assert widths[0] > widths[1] > widths[2] > 0
@@ -67,9 +69,9 @@ def test_ci_contains_point_and_shrinks(stat):
 
 def test_bootstrap_deterministic_and_degenerate():
     x = np.random.default_rng(2).normal(size=10)
-    assert rp.bootstrap_ci(x, "iqm", seed=3) == rp.bootstrap_ci(x, "iqm", seed=3)
-    assert rp.bootstrap_ci(x, "iqm", seed=3) != rp.bootstrap_ci(x, "iqm", seed=4)
-    assert rp.bootstrap_ci([42.0], "mean") == (42.0, 42.0, 42.0)  # one seed: the value itself
+    assert statistics.bootstrap_ci(x, "iqm", seed=3) == statistics.bootstrap_ci(x, "iqm", seed=3)
+    assert statistics.bootstrap_ci(x, "iqm", seed=3) != statistics.bootstrap_ci(x, "iqm", seed=4)
+    assert statistics.bootstrap_ci([42.0], "mean") == (42.0, 42.0, 42.0)  # one seed: the value itself
 
 
 def test_bootstrap_is_stratified():
@@ -77,20 +79,20 @@ def test_bootstrap_is_stratified():
     # of each task, so the mean is always 50 and the interval collapses to [50, 50]. Resampling the
     # four runs as one pool instead sometimes draws e.g. three A's (mean 25) or four B's (100).
     a, b = np.zeros(2), np.full(2, 100.0)
-    point, lo, hi = rp.stratified_bootstrap([a, b], "mean", n_boot=2000, seed=0)
+    point, lo, hi = statistics.stratified_bootstrap([a, b], "mean", n_boot=2000, seed=0)
     assert (point, lo, hi) == (50.0, 50.0, 50.0)
-    _, lo_pool, hi_pool = rp.bootstrap_ci(np.concatenate([a, b]), "mean", n_boot=2000, seed=0)
+    _, lo_pool, hi_pool = statistics.bootstrap_ci(np.concatenate([a, b]), "mean", n_boot=2000, seed=0)
     assert lo_pool <= 25.0 and hi_pool >= 75.0
     # Unequal strata: each keeps its own size (3 of A, 1 of B -> mean 25 every time).
-    assert rp.stratified_bootstrap([np.zeros(3), [100.0]], "mean", seed=0) == (25.0, 25.0, 25.0)
+    assert statistics.stratified_bootstrap([np.zeros(3), [100.0]], "mean", seed=0) == (25.0, 25.0, 25.0)
 
 
 def test_bootstrap_over_curves():
     # [seeds, steps]: one interval per step, each containing the per-step estimate.
     x = np.random.default_rng(5).normal(size=(6, 4)) + np.arange(4)
-    point, lo, hi = rp.bootstrap_ci(x, "iqm", n_boot=500, seed=0)
+    point, lo, hi = statistics.bootstrap_ci(x, "iqm", n_boot=500, seed=0)
     assert point.shape == lo.shape == hi.shape == (4,)
-    np.testing.assert_allclose(point, [rp.iqm(x[:, t]) for t in range(4)])
+    np.testing.assert_allclose(point, [statistics.iqm(x[:, t]) for t in range(4)])
     assert np.all(lo <= point) and np.all(point <= hi)
 
 
@@ -109,7 +111,7 @@ def make_run(
     summary=True,
     **overrides,
 ):
-    """A fabricated run directory in the layout ddpg_jax.run writes."""
+    """A fabricated run directory in the layout `host.rundir` describes."""
     path.mkdir(parents=True)
     config = {"env": env, "algo": algo, "preset": preset, "total_steps": 30000, "num_envs": 8}
     hparams = {"actor_lr": 3e-4, "critic_lr": 3e-4, "tau": 0.005}
@@ -153,7 +155,7 @@ def make_sweep(root):
 
 def test_find_and_group(tmp_path):
     make_sweep(tmp_path)
-    paths = rp.find_runs(tmp_path)
+    paths = rundir.find_runs(tmp_path)
     assert len(paths) == 10
     groups = rp.group_runs([rp.load_run(p) for p in paths])
     labels = [(g.env, g.label, g.n) for g in groups]
@@ -165,13 +167,13 @@ def test_find_and_group(tmp_path):
     ]
     assert sorted(r.seed for r in groups[1].runs) == [0, 1, 2, 3]
     # A single run directory is itself the only run.
-    assert rp.find_runs(paths[0]) == [paths[0]]
+    assert rundir.find_runs(paths[0]) == [paths[0]]
 
 
 def test_report_table_and_plots(tmp_path, capsys):
     make_sweep(tmp_path)
-    args = rp.ReportArgs(dir=str(tmp_path), n_boot=500)
-    assert rp.cmd_report(args) == 0
+    args = cli.ReportArgs(dir=str(tmp_path), n_boot=500)
+    assert cli.cmd_report(args) == 0
     stdout = capsys.readouterr().out
     md = (tmp_path / "report.md").read_text()
     assert stdout == md
@@ -240,15 +242,12 @@ def test_errors(tmp_path):
     from ddpg_jax.config import ConfigError
 
     with pytest.raises(ConfigError, match="no run directory"):
-        rp.cmd_report(rp.ReportArgs(dir=str(tmp_path)))
+        cli.cmd_report(cli.ReportArgs(dir=str(tmp_path)))
     with pytest.raises(ConfigError, match="not a directory"):
-        rp.cmd_report(rp.ReportArgs(dir=str(tmp_path / "missing")))
+        cli.cmd_report(cli.ReportArgs(dir=str(tmp_path / "missing")))
 
 
-def test_cli(tmp_path, monkeypatch, capsys):
-    from ddpg_jax import cli
-
-    monkeypatch.setitem(cli.COMMANDS, "report", (rp.ReportArgs, rp.cmd_report))
+def test_cli(tmp_path, capsys):
     make_run(tmp_path / "run", returns=[3.0, 9.0])
     out = tmp_path / "elsewhere"
     assert cli.main(["report", str(tmp_path / "run"), "--out", str(out), "--no-plots"]) == 0

@@ -17,10 +17,13 @@ import numpy as np
 import pytest
 from probes import Probe
 
-from ddpg_jax import cli, sweep, xla_flags
-from ddpg_jax.checkpoint import Checkpointer
-from ddpg_jax.config import HParams, apply_overrides, make_preset
-from ddpg_jax.run import RunSpec, drive, program_width
+from ddpg_jax import cli
+from ddpg_jax.config import HParams
+from ddpg_jax.host import memory, sweep, xla_flags
+from ddpg_jax.host.checkpoint import Checkpointer
+from ddpg_jax.host.driver import RunSpec, drive, program_width
+from ddpg_jax.host.overrides import apply_overrides
+from ddpg_jax.host.presets import make_preset
 from ddpg_jax.train import make_train
 
 CHILD = Path(__file__).with_name("child.py")
@@ -138,7 +141,7 @@ def test_resume_of_a_carry_stored_at_another_run_width(tmp_path, monkeypatch):
     two runs per device) resumes on the CPU's two-run program: the restored run is padded with a copy
     of itself. With this config (no layer norm) the two widths give the same bits, so the resumed run
     equals the uninterrupted one-run program exactly."""
-    import ddpg_jax.run
+    import ddpg_jax.host.driver
 
     cfg_full, hp = small_cfg()
     cfg_part, _ = small_cfg(total_steps=896)
@@ -150,7 +153,7 @@ def test_resume_of_a_carry_stored_at_another_run_width(tmp_path, monkeypatch):
         drive(cfg, Probe("obs"), [spec], tmp_path / name, progress=False, plots=False, **kw)
         return lines(spec.out)
 
-    monkeypatch.setattr(ddpg_jax.run, "min_runs_per_device", lambda: 1)
+    monkeypatch.setattr(ddpg_jax.host.driver, "min_runs_per_device", lambda: 1)
     full = go("full", cfg_full)
     go("part", cfg_part)
     monkeypatch.undo()
@@ -188,18 +191,22 @@ def test_kill_during_saves_leaves_a_loadable_checkpoint(tmp_path):
 
 
 def test_sweep_groups_grid_and_memory_split_give_the_same_numbers(tmp_path, monkeypatch):
-    import ddpg_jax.run
+    import ddpg_jax.host.driver
 
-    monkeypatch.setattr(ddpg_jax.run, "make_env", lambda cfg: Probe("obs"))
+    monkeypatch.setattr(ddpg_jax.host.driver, "make_env", lambda cfg: Probe("obs"))
     base = dict(
-        env="probe", seeds=2, set=SMALL + ["total_steps=768"], grid=["critic_lr=1e-3,3e-3"], no_progress=True
+        env="probe",
+        algo="ddpg",
+        preset="fast",
+        seeds=2,
+        sets=SMALL + ["total_steps=768"],
+        grid=["critic_lr=1e-3,3e-3"],
+        progress=False,
     )
-    one = sweep.run_sweep(sweep.SweepArgs(**base, out=str(tmp_path / "one")))
+    one = sweep.run_sweep(**base, out=tmp_path / "one")
     cfg, _ = small_cfg(total_steps=768)  # a memory limit that fits 2 of the 4 runs
-    per_run = sweep.bytes_per_run(cfg, 1, 1, 1)
-    split = sweep.run_sweep(
-        sweep.SweepArgs(**base, out=str(tmp_path / "split"), memory_limit_gb=2.5 * per_run / 2**30)
-    )
+    per_run = memory.bytes_per_run(cfg, 1, 1, 1)
+    split = sweep.run_sweep(**base, out=tmp_path / "split", memory_limit_gb=2.5 * per_run / 2**30)
     assert one["groups"] == 1 and split["groups"] == 2
     record = json.loads((tmp_path / "split" / "sweep.json").read_text())
     assert [len(g["runs"]) for g in record["groups"]] == [2, 2]
@@ -242,7 +249,7 @@ def test_sharded_sweep_equals_unsharded(tmp_path):
     "argv, needle",
     [
         (["sweep", "--env", "probe", "--seeds", "0"], "--seeds=0"),
-        (["sweep", "--env", "probe", "--grid", "bogus=1,2"], "unknown grid key 'bogus'"),
+        (["sweep", "--env", "probe", "--grid", "bogus=1,2"], "--grid bogus=1,2: unknown key 'bogus'"),
         (["sweep", "--env", "probe", "--grid", "num_envs=a,b"], "expected a value of type int"),
         (["resume", "/nonexistent/run"], "neither a run nor a sweep"),
         (["sweep", "--env", "pendulum_swingup", "--memory-limit-gb", "1e-6"], "run(s) per device need ~"),
@@ -264,9 +271,9 @@ def test_resume_without_checkpoint_exits_2(capsys, tmp_path):
 
 
 def test_eval_restores_the_checkpoint_and_reports_returns(tmp_path, capsys, monkeypatch):
-    import ddpg_jax.run
+    import ddpg_jax.host.driver
 
-    monkeypatch.setattr(ddpg_jax.run, "make_env", lambda cfg: Probe("obs"))
+    monkeypatch.setattr(ddpg_jax.host.driver, "make_env", lambda cfg: Probe("obs"))
     out = tmp_path / "run"
     assert (
         cli.main(

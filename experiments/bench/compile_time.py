@@ -93,7 +93,7 @@ def train_once(
 def configure_xla() -> None:
     """The XLA flags `ddpg-jax` sets before JAX's first computation (they are part of the cache key)."""
     try:
-        from ddpg_jax import xla_flags
+        from ddpg_jax.host import xla_flags
     except ImportError:  # a package without it sets none
         return
     xla_flags.configure()
@@ -111,8 +111,10 @@ def breakdown(env_name: str, algo: str, preset: str, sets: list[str], total_step
     import jax
     import jax.numpy as jnp
 
-    from ddpg_jax.config import apply_overrides, make_preset, validate
-    from ddpg_jax.run import build_trainer, enable_compilation_cache, make_env, stack_hparams
+    from ddpg_jax.config import validate
+    from ddpg_jax.host.driver import build_trainer, enable_compilation_cache, make_env, stack_hparams
+    from ddpg_jax.host.overrides import apply_overrides
+    from ddpg_jax.host.presets import make_preset
 
     import_s = time.perf_counter() - t
     cfg, hp = make_preset(preset, env_name, algo)

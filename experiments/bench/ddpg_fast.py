@@ -68,12 +68,15 @@ def physics_ceiling(task: str, num_envs: int, steps: int, repeats: int) -> dict:
 
 
 def chunk_throughput(task: str, overrides: dict, repeats: int, *, updates: bool = True) -> dict:
-    from ddpg_jax.config import apply_overrides, make_preset, validate
-    from ddpg_jax.run import make_env
+    from ddpg_jax.config import validate
+    from ddpg_jax.host.driver import make_env
+    from ddpg_jax.host.overrides import apply_overrides
+    from ddpg_jax.host.presets import make_preset
     from ddpg_jax.train import make_train
 
-    cfg, hp = make_preset("fast", task, "ddpg")
-    cfg, hp = apply_overrides(cfg, hp, {k: str(v) for k, v in overrides.items()})
+    sets = {k: v for k, v in overrides.items() if k != "algo"}
+    cfg, hp = make_preset("fast", task, overrides.get("algo", "ddpg"))
+    cfg, hp = apply_overrides(cfg, hp, [f"{k}={v}" for k, v in sets.items()])
     validate(cfg, hp)
     env = make_env(cfg)
     trainer = make_train(cfg, env, updates=updates)
@@ -92,11 +95,12 @@ def chunk_throughput(task: str, overrides: dict, repeats: int, *, updates: bool 
 
 
 def time_to_score(task: str, threshold: float, overrides: dict, out: Path, seed: int = 0) -> dict:
-    from ddpg_jax.config import apply_overrides, make_preset
-    from ddpg_jax.run import train_run
+    from ddpg_jax.host.driver import train_run
+    from ddpg_jax.host.overrides import apply_overrides
+    from ddpg_jax.host.presets import make_preset
 
     cfg, hp = make_preset("fast", task, "ddpg")
-    cfg, hp = apply_overrides(cfg, hp, {k: str(v) for k, v in overrides.items()})
+    cfg, hp = apply_overrides(cfg, hp, [f"{k}={v}" for k, v in overrides.items()])
     t = time.perf_counter()
     result = train_run(
         cfg, hp, seed=seed, out=out / f"{task}-{seed}", overwrite=True, progress=False, plots=False

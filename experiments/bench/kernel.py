@@ -7,7 +7,7 @@ observations, actions in [-1, 1], rewards, discount 1), one gradient update per 
   (ReLU, tanh policy; the critic takes the action at its second layer, as ours), `optax.adam`
   with its learning rate baked in, `optax.incremental_update` soft targets; TD3 adds twin critics
   (stacked, vmapped), clipped target smoothing and a policy delay of 2 through `lax.cond`.
-- ``ddpg`` / ``td3`` / ``naf``: `ddpg_jax.ddpg.update` / `ddpg_jax.naf.update` exactly as the
+- ``ddpg`` / ``td3`` / ``naf``: `ddpg_jax.agents.ddpg.update` / `ddpg_jax.agents.naf.update` exactly as the
   training loop calls them (traced `HParams`, `inject_hyperparams` Adam, metrics), with the
   network normalisation given per row (``none``, ``layer``, ``batch``).
 - ``+sample`` rows draw each minibatch inside the scan from our device replay
@@ -158,7 +158,8 @@ def make_plain(
 def make_ours(algo: str, norm: str, obs_dim: int, act_dim: int, hidden: Sequence[int], batch_size: int):
     """(init(key) -> AgentState, update(state, batch, hp), hp) of our agent with the loop's settings."""
     from ddpg_jax import agents
-    from ddpg_jax.config import make_preset, validate
+    from ddpg_jax.config import validate
+    from ddpg_jax.host.presets import make_preset
 
     preset = "td3" if algo == "td3" else "fast"
     cfg, hp = make_preset(preset, "cheetah_run", algo)
@@ -166,10 +167,10 @@ def make_ours(algo: str, norm: str, obs_dim: int, act_dim: int, hidden: Sequence
         cfg, actor_hidden=tuple(hidden), critic_hidden=tuple(hidden), norm=norm, batch_size=batch_size
     )
     validate(cfg, hp)
-    module = agents.get(algo)
+    agent = agents.get(algo)
     spec = types.SimpleNamespace(obs_dim=obs_dim, act_dim=act_dim)
     hp = hp.as_arrays()
-    return (lambda key: module.init(key, spec, cfg, hp)), module.update, hp
+    return (lambda key: agent.init(key, spec, agent.configure(cfg), hp)), agent.update, hp
 
 
 # Harness -------------------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ temporaries; nothing runs). Peak ≈ arguments + temporaries + outputs − alias
 Row ``seeds``: peak bytes as fixed + R·per-seed (fitted through the program rows, or the carry
 alone with ``--no-compile``), and the largest R that fits in the device's `memory_stats()`
 bytes_limit (what this process may allocate) and in a nominal 80 GiB card; cross-checked against
-`sweep.bytes_per_run` (the sweep's own estimate) and `sweep.available_bytes`.
+`host.memory.bytes_per_run` (the sweep's own estimate) and `host.memory.available_bytes`.
 ``--tiny`` runs CPU sizes.
 """
 
@@ -52,7 +52,7 @@ def tree_bytes(tree) -> int:
 
 def program_memory(trainer, hp, seeds: int) -> dict:
     """XLA's memory analysis of the vmapped chunk for `seeds` runs (compiled, not run)."""
-    from ddpg_jax.run import stack_hparams
+    from ddpg_jax.host.driver import stack_hparams
 
     keys = jnp.stack([jax.random.key(s) for s in range(seeds)])
     hps = stack_hparams([hp] * seeds)
@@ -86,10 +86,12 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     configure_xla()  # the flags `ddpg-jax` runs with, before JAX's first computation
 
-    from ddpg_jax import sweep
-    from ddpg_jax.config import apply_overrides, make_preset, validate
+    from ddpg_jax.config import validate
+    from ddpg_jax.host import memory as sweep
+    from ddpg_jax.host.driver import make_env
+    from ddpg_jax.host.overrides import apply_overrides
+    from ddpg_jax.host.presets import make_preset
     from ddpg_jax.replay import bytes_per_transition, make_replay
-    from ddpg_jax.run import make_env
     from ddpg_jax.train import make_train
 
     sets = [f"replay_capacity={args.capacity}"] + [kv for kv in args.set.split(",") if kv]

@@ -58,25 +58,25 @@ def variant_of(sweep_dir: Path, entry: dict) -> str:
 
 
 def run_sweep(task: str, name: str, seeds: int, sets: list[str], out: Path) -> dict:
-    from ddpg_jax import sweep
-    from ddpg_jax.imagination import MB_KEYS
+    from ddpg_jax.config import MB_KEYS
+    from ddpg_jax.host import sweep
 
     if name == "naf":  # the plain program takes no model-based keys
         sets = [s for s in sets if s.split("=", 1)[0].replace("-", "_") not in MB_KEYS]
     extra_sets, grid = SWEEPS[name]
-    args = sweep.SweepArgs(
+    return sweep.run_sweep(
         env=task,
         algo="naf",
         preset="fast",
         seeds=seeds,
         model_based=name != "naf",
-        set=[*sets, *extra_sets],
+        sets=[*sets, *extra_sets],
         grid=grid,
-        out=str(out / f"{task}-{name}"),
+        out=out / f"{task}-{name}",
         overwrite=True,
-        no_progress=True,
+        progress=False,
+        record={"env": task, "variant": name, "seeds": seeds, "set": [*sets, *extra_sets], "grid": grid},
     )
-    return sweep.run_sweep(args)
 
 
 def shared_sets(args) -> list[str]:

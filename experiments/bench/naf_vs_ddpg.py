@@ -23,21 +23,20 @@ from pathlib import Path
 
 
 def run_sweeps(tasks, algos, seeds, total_steps, out: Path, extra: list[str]) -> None:
-    from ddpg_jax import sweep
+    from ddpg_jax.host import sweep
 
     for task in tasks:
         for algo in algos:
-            args = sweep.SweepArgs(
+            sweep.run_sweep(
                 env=task,
                 algo=algo,
                 preset="fast",
                 seeds=seeds,
-                set=[f"total_steps={total_steps}", *extra],
-                out=str(out / f"{task}-{algo}"),
+                sets=[f"total_steps={total_steps}", *extra],
+                out=out / f"{task}-{algo}",
                 overwrite=True,
-                no_progress=True,
+                progress=False,
             )
-            sweep.run_sweep(args)
 
 
 def _curve(run_dir: Path) -> list[dict]:

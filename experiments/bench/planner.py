@@ -1,6 +1,6 @@
 """iLQG planner on the true model (issue #6): return and compute time per control step, per task.
 
-For each task, `ddpg_jax.planner`'s receding-horizon iLQR (the task's `planner.SETTINGS`) plays
+For each task, `ddpg_jax.host.planner`'s receding-horizon iLQR (the task's `costs.SETTINGS`) plays
 `--episodes` full episodes together (vmapped, one program), and a uniform random policy plays
 `--random-episodes`: the two anchors of the normalised score. The planner programs of all tasks
 compile first, in parallel threads (XLA compiles on the host's cores; tracing holds the GIL), then
@@ -44,7 +44,8 @@ def prepare_all(envs_: dict, episodes: int, random_episodes: int, keys: dict, st
     {task: (random returns, seconds)}, wall seconds)."""
     import jax
 
-    from ddpg_jax import planner
+    from ddpg_jax.control import costs
+    from ddpg_jax.host import planner
 
     seconds: dict[str, float] = {}
     random: dict[str, tuple] = {}
@@ -55,8 +56,8 @@ def prepare_all(envs_: dict, episodes: int, random_episodes: int, keys: dict, st
             env = envs_[task]
             plan_key, random_key = keys[task]
             t = time.perf_counter()
-            x0 = planner._init_fn(env.model)(jax.random.split(plan_key, episodes))
-            planner._compiled(env, planner.settings_for(task), steps[task], x0.shape, x0.dtype)
+            x0 = planner.initial_states(env.model)(jax.random.split(plan_key, episodes))
+            planner.compiled_episodes(env, costs.settings_for(task), steps[task], x0.shape, x0.dtype)
             seconds[task] = time.perf_counter() - t
             t = time.perf_counter()
             returns = planner.random_returns(env, random_episodes, random_key, steps[task])
@@ -113,8 +114,9 @@ def main(argv=None) -> int:
     import numpy as np
 
     import envs
-    from ddpg_jax import planner
-    from ddpg_jax.checkpoint import write_json
+    from ddpg_jax.control import costs
+    from ddpg_jax.host import planner
+    from ddpg_jax.host.rundir import write_json
 
     tasks = [t for t in args.tasks.split(",") if t]
     envs_ = {t: envs.make(t) for t in tasks}
@@ -137,12 +139,14 @@ def main(argv=None) -> int:
     )
     print(f"compiled {len(tasks)} planner programs in {meta['compile_wall_s']:.1f} s (parallel)", flush=True)
     for task in tasks:
-        env, settings = envs_[task], planner.settings_for(task)
+        env, settings = envs_[task], costs.settings_for(task)
         runs, returns = [], None
         with exclusive(args.lock) as waited:
             started = time.time()
             for _ in range(args.repeats):
-                returns, timing = planner._plan(env, args.episodes, keys[task][0], settings, steps[task])
+                returns, timing = planner.plan_with_timing(
+                    env, args.episodes, keys[task][0], settings, steps[task]
+                )
                 runs.append(timing["run_seconds"])
             ended = time.time()
         rand, random_s = randoms[task]

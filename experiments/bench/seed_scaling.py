@@ -27,8 +27,10 @@ def main(argv=None) -> int:
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
 
-    from ddpg_jax.config import apply_overrides, make_preset, validate
-    from ddpg_jax.run import RunSpec, drive, make_env
+    from ddpg_jax.config import validate
+    from ddpg_jax.host.driver import RunSpec, drive, make_env
+    from ddpg_jax.host.overrides import apply_overrides
+    from ddpg_jax.host.presets import make_preset
 
     cfg, hp = make_preset("fast", args.task, "ddpg")
     sets = [kv for kv in args.set.split(",") if kv]

@@ -1,0 +1,275 @@
+"""DDPG (Lillicrap et al. 2015, arXiv 1509.02971) and TD3 (Fujimoto et al. 2018, arXiv 1802.09477).
+
+The agent is pure functions over an `AgentState` pytree, gathered in the value `AGENT`
+(`types.Agent`):
+
+    state = init(key, spec, DDPGConfig(...), hp)   # or the trainer's Config, read by DDPGConfig.of
+    action = policy(state, obs)                  # μ(s), deterministic, in [-1, 1]
+    action = explore(state, obs, eps)            # clip(μ(s) + ε, −1, 1)
+    state, metrics = update(state, batch, hp)    # one gradient step on a minibatch
+
+`update` is jittable and vmappable; `hp` (`config.HParams`) is traced, so learning rates, τ, γ and
+the weight decay can be swept without recompiling. The network shapes and the TD3 switches are
+static (`DDPGConfig`) and live in `state.static` (not a pytree leaf).
+
+Critics are always stored stacked on a leading axis `[C]` (C = 1 for DDPG, 2 for TD3's twin
+critics) and applied with `jax.vmap`, so one code path serves both.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from ddpg_jax import optim
+from ddpg_jax.config import HParams
+from ddpg_jax.networks import Actor, Critic, apply_train
+from ddpg_jax.optim import l2_penalty, soft_update
+from ddpg_jax.types import Agent, Metrics, Transition
+
+Variables = Any  # flax variable dict: {"params": ..., "batch_stats": ...}
+
+
+@dataclasses.dataclass(frozen=True)
+class DDPGConfig:
+    """What the agent reads of the configuration: static, hashable (changing it recompiles)."""
+
+    actor_hidden: tuple[int, ...] = (400, 300)
+    """Hidden widths of the actor."""
+    critic_hidden: tuple[int, ...] = (400, 300)
+    """Hidden widths of the critic; the action enters at the second layer."""
+    norm: str = "batch"
+    """batch (the paper), layer or none (`networks`)."""
+    twin_critics: bool = False
+    """TD3: two critics and the min of their targets."""
+    policy_delay: int = 1
+    """TD3: the actor and targets move once every this many critic updates."""
+    target_smoothing: bool = False
+    """TD3: clipped Gaussian noise on the target action."""
+    target_network: bool = True
+    """False: the online networks stand in for the targets (the paper's ablation)."""
+
+    @classmethod
+    def of(cls, cfg: Any) -> DDPGConfig:
+        """The fields of a trainer `config.Config` (or anything with these attributes) it needs."""
+        return cls(
+            actor_hidden=tuple(cfg.actor_hidden),
+            critic_hidden=tuple(cfg.critic_hidden),
+            norm=cfg.norm,
+            twin_critics=cfg.twin_critics,
+            policy_delay=cfg.policy_delay,
+            target_smoothing=cfg.target_smoothing,
+            target_network=cfg.target_network,
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentStatic:
+    """Static structure of the agent (hashable, part of the pytree definition)."""
+
+    obs_dim: int
+    act_dim: int
+    config: DDPGConfig
+
+    @property
+    def num_critics(self) -> int:
+        return 2 if self.config.twin_critics else 1
+
+    @property
+    def actor(self) -> Actor:
+        return Actor(self.act_dim, self.config.actor_hidden, self.config.norm)
+
+    @property
+    def critic(self) -> Critic:
+        return Critic(self.config.critic_hidden, self.config.norm)
+
+
+@flax.struct.dataclass
+class AgentState:
+    """Everything the agent learns. Every field but `static` is an array pytree."""
+
+    actor: Variables  # {"params", ["batch_stats"]}
+    critic: Variables  # leaves stacked [C, ...]
+    actor_target: Variables
+    critic_target: Variables
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    key: jax.Array  # consumed by target policy smoothing; advances on every update
+    step: jax.Array  # [] int32, gradient updates taken
+    static: AgentStatic = flax.struct.field(pytree_node=False)
+
+
+def init(key: jax.Array, spec: Any, config: DDPGConfig | Any, hp: HParams) -> AgentState:
+    """Initialise actor, critic(s), their targets (copies) and Adam states.
+
+    Args:
+      key: PRNG key.
+      spec: an `envs.EnvSpec` (uses `obs_dim`, `act_dim`).
+      config: a `DDPGConfig` (network widths, norm, TD3 switches), or a trainer `config.Config`,
+        from which `DDPGConfig.of` reads them.
+      hp: traced `HParams` (learning rates seed the optimiser states).
+    """
+    config = config if isinstance(config, DDPGConfig) else DDPGConfig.of(config)
+    static = AgentStatic(spec.obs_dim, spec.act_dim, config)
+    actor_key, critic_key, state_key = jax.random.split(key, 3)
+    obs = jnp.zeros((1, static.obs_dim))
+    act = jnp.zeros((1, static.act_dim))
+    actor = static.actor.init(actor_key, obs)
+    critic_keys = jax.random.split(critic_key, static.num_critics)
+    critic = jax.vmap(static.critic.init, in_axes=(0, None, None))(critic_keys, obs, act)
+    opt = optim.adam()
+    return AgentState(
+        actor=actor,
+        critic=critic,
+        actor_target=actor,
+        critic_target=critic,
+        actor_opt=optim.with_lr(opt.init(actor["params"]), hp.actor_lr),
+        critic_opt=optim.with_lr(opt.init(critic["params"]), hp.critic_lr),
+        key=state_key,
+        step=jnp.zeros((), jnp.int32),
+        static=static,
+    )
+
+
+def policy(state: AgentState, obs: jax.Array) -> jax.Array:
+    """μ(s) with running statistics (inference mode).  obs: [..., O] -> [..., A] in [-1, 1]."""
+    return state.static.actor.apply(state.actor, obs, train=False)
+
+
+def explore(state: AgentState, obs: jax.Array, eps: jax.Array) -> jax.Array:
+    """Exploration action clip(μ(s) + ε, −1, 1).  obs: [E, O], eps: [E, A] -> [E, A]."""
+    return jnp.clip(policy(state, obs) + eps, -1.0, 1.0)
+
+
+def value(state: AgentState, obs: jax.Array) -> jax.Array:
+    """The first critic's estimate Q(s, μ(s)).  obs: [..., O] -> [...]."""
+    return q_values(state, obs, policy(state, obs))[0]
+
+
+def q_values(state: AgentState, obs: jax.Array, action: jax.Array) -> jax.Array:
+    """Q(s, a) of every critic in inference mode.  [..., O], [..., A] -> [C, ...]."""
+    critic = state.static.critic
+    return jax.vmap(lambda v: critic.apply(v, obs, action, train=False))(state.critic)
+
+
+def critic_target(state: AgentState, batch: Transition, hp: HParams, key: jax.Array) -> jax.Array:
+    """y = r + γ·d·min_c Q'_c(s', μ'(s') [+ clip(ε, −c, c)]) — DDPG Alg. 1 / TD3 eq. (10) and §5.3.
+
+    With `target_network=False` the online networks stand in for the targets (the paper's ablation).
+    Returns y: [B], without gradient.
+    """
+    static = state.static
+    actor_t = state.actor_target if static.config.target_network else state.actor
+    critic_t = state.critic_target if static.config.target_network else state.critic
+    next_action = static.actor.apply(actor_t, batch.next_obs, train=False)
+    if static.config.target_smoothing:
+        eps = jax.random.normal(key, next_action.shape) * hp.target_noise
+        eps = jnp.clip(eps, -hp.target_noise_clip, hp.target_noise_clip)
+        next_action = jnp.clip(next_action + eps, -1.0, 1.0)
+    q_next = jax.vmap(lambda v: static.critic.apply(v, batch.next_obs, next_action, train=False))(critic_t)
+    y = batch.reward + hp.gamma * batch.discount * jnp.min(q_next, axis=0)
+    return jax.lax.stop_gradient(y)
+
+
+def critic_loss(critic_params: Any, state: AgentState, batch: Transition, y: jax.Array, hp: HParams):
+    """L = Σ_c mean_B (Q_c(s, a) − y)² + λ·½Σ‖W‖² (DDPG §7: λ = 1e-2 on the critic's weights)."""
+    static = state.static
+
+    def one(params, variables):
+        q, new_vars = apply_train(static.critic, {**variables, "params": params}, batch.obs, batch.action)
+        return jnp.mean(jnp.square(q - y)), (q, new_vars)
+
+    td, (q, new_vars) = jax.vmap(one)(critic_params, state.critic)
+    loss = jnp.sum(td) + hp.critic_weight_decay * l2_penalty(critic_params)
+    return loss, (jnp.sum(td), q, new_vars)
+
+
+def actor_loss(actor_params: Any, state: AgentState, critic: Variables, batch: Transition):
+    """J = −mean_B Q_1(s, μ(s)); its gradient is the deterministic policy gradient (DDPG eq. 6)."""
+    static = state.static
+    action, new_actor = apply_train(static.actor, {**state.actor, "params": actor_params}, batch.obs)
+    first = jax.tree.map(lambda x: x[0], critic)
+    # The critic runs in training mode here so its state-path batch norm sees the same statistics as
+    # in its own update; its running averages are not touched by the actor step.
+    q, _ = apply_train(static.critic, first, batch.obs, action)
+    return -jnp.mean(q), new_actor
+
+
+def update(state: AgentState, batch: Transition, hp: HParams) -> tuple[AgentState, Metrics]:
+    """One DDPG/TD3 step (Lillicrap et al. 2015, Alg. 1; Fujimoto et al. 2018, Alg. 1).
+
+    1. critic on y = r + γ·d·Q'(s', μ'(s')) (twin-min and smoothing for TD3),
+    2. actor on ∇_a Q(s, a)|_{a=μ(s)} · ∇_θ μ(s) — every `policy_delay` updates,
+    3. targets θ' ← τθ + (1 − τ)θ' — with the actor.
+
+    Args:
+      state: `AgentState`.
+      batch: `Transition` with leading axis [B].
+      hp: traced `HParams` (uses actor_lr, critic_lr, critic_weight_decay, gamma, tau, target_noise*).
+    Returns:
+      (new state, metrics: losses/critic_loss, losses/actor_loss, losses/actor_updated (1.0 when the
+      actor moved this step), losses/q_values).
+    """
+    static = state.static
+    key, smooth_key = jax.random.split(state.key)
+    opt = optim.adam()
+
+    y = critic_target(state, batch, hp, smooth_key)
+    grads, (td, q, new_critic_vars) = jax.grad(critic_loss, has_aux=True)(
+        state.critic["params"], state, batch, y, hp
+    )
+    critic_opt = optim.with_lr(state.critic_opt, hp.critic_lr)
+    updates, critic_opt = opt.update(grads, critic_opt, state.critic["params"])
+    critic = {**new_critic_vars, "params": optax.apply_updates(state.critic["params"], updates)}
+    state = state.replace(critic=critic, critic_opt=critic_opt, key=key, step=state.step + 1)
+
+    def actor_step(state: AgentState) -> tuple[AgentState, jax.Array]:
+        (a_loss, new_actor), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
+            state.actor["params"], state, state.critic, batch
+        )
+        actor_opt = optim.with_lr(state.actor_opt, hp.actor_lr)
+        a_updates, actor_opt = opt.update(a_grads, actor_opt, state.actor["params"])
+        actor = {**new_actor, "params": optax.apply_updates(state.actor["params"], a_updates)}
+        state = state.replace(actor=actor, actor_opt=actor_opt)
+        if static.config.target_network:
+            state = state.replace(
+                actor_target=soft_update(state.actor_target, state.actor, hp.tau),
+                critic_target=soft_update(state.critic_target, state.critic, hp.tau),
+            )
+        return state, a_loss
+
+    actor_turn = jnp.ones((), bool)
+    if static.config.policy_delay == 1:
+        state, a_loss = actor_step(state)
+    else:
+        # `state.step` was incremented above: the actor moves on critic updates d, 2d, 3d, …
+        def skip(state: AgentState) -> tuple[AgentState, jax.Array]:
+            return state, jnp.zeros((), jnp.float32)
+
+        actor_turn = state.step % static.config.policy_delay == 0
+        state, a_loss = jax.lax.cond(actor_turn, actor_step, skip, state)
+
+    metrics = {
+        "losses/critic_loss": td / static.num_critics,
+        "losses/actor_loss": a_loss,  # 0 on the critic-only steps of TD3; see actor_updated
+        "losses/actor_updated": actor_turn.astype(jnp.float32),
+        "losses/q_values": jnp.mean(q),
+    }
+    return state, metrics
+
+
+AGENT = Agent(
+    name="ddpg",
+    configure=DDPGConfig.of,
+    init=init,
+    policy=policy,
+    explore=explore,
+    value=value,
+    update=update,
+)
+"""DDPG — and TD3 when the `DDPGConfig` switches twin critics, smoothing and the delay on."""

@@ -1,0 +1,211 @@
+"""Model-predictive control: receding-horizon iLQR (`ilqr`) over an episode, in one `lax.scan`.
+
+MPC (`mpc`): one `lax.scan` over control steps; each step warm-starts `ilqr` from the previous plan
+shifted by one step (and the previous μ, Δ), runs `iterations_per_step` iterations, applies U[0].
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from ddpg_jax.control.derivatives import Cost, Dynamics
+from ddpg_jax.control.ilqr import Options, Reason, check_bounds, check_static, make_options, solve
+
+_SHIFT_FILLS = ("last", "zero")
+
+
+class MPCResult(NamedTuple):
+    """Closed-loop MPC episode (leading batch axis [B, ...] when x0 was batched)."""
+
+    X: jax.Array  # [steps+1, n] executed states, X[0] = x0
+    U: jax.Array  # [steps, m]   executed controls
+    stage_cost: jax.Array  # [steps]  cost(X_t, U_t, 0): the executed running cost for time-invariant costs
+    plan_cost: jax.Array  # [steps]   predicted horizon cost of the plan each control came from
+    mu: jax.Array  # [steps]          regulariser after each solve
+    iterations: jax.Array  # [steps]  iterations each solve ran
+    reason: jax.Array  # [steps]      `Reason` of each solve
+    plan: jax.Array  # [H, m]         shifted plan after the last step (warm start to go on)
+
+
+def mpc(
+    dynamics: Dynamics,
+    cost: Cost,
+    x0: jax.Array,
+    U_init: jax.Array,
+    horizon: int | None = None,
+    steps: int = 100,
+    iterations_per_step: int = 1,
+    *,
+    plant: Callable[[jax.Array, jax.Array], jax.Array] | None = None,
+    initial_iterations: int = 0,
+    shift_fill: str = "last",
+    lower: jax.Array | float | None = -1.0,
+    upper: jax.Array | float | None = 1.0,
+    regularization: str = "state",
+    qp_iterations: int = 20,
+    **solver: float | jax.Array,
+) -> MPCResult:
+    """Receding-horizon iLQR: at each control step warm-start from the shifted previous plan, run
+    `iterations_per_step` iLQR iterations, apply the first control, and shift (Tassa et al. 2012 §IV).
+
+    The plan is shifted by one step and its last control repeated (`shift_fill="last"`) or zeroed
+    ("zero"); μ and Δ carry over between solves (back to `mu_init`, 1 after a solve that ended in
+    MU_MAX). The episode is one `lax.scan` over control steps; a batch of initial states is `vmap`ped
+    over (each episode equals its solo run). Compiled once per (functions, shapes, static options);
+    the first solve and the per-step ones share one compiled solve (the scan's step −1), so the
+    program holds the dynamics three times (rollout, linearisation, line search) plus the plant.
+
+    Args:
+      dynamics, cost: the model and cost as for `ilqr`; `t` is the time within the horizon.
+      x0: [n] or a batch [B, n] of initial states.
+      U_init: [H, m] initial plan (or [B, H, m] per episode), or [m] tiled over `horizon`.
+      horizon: H; needed only when U_init is [m]; must match U_init otherwise.
+      steps: control steps executed.
+      iterations_per_step: iLQR iterations per control step (1 is Tassa's real-time setting).
+      plant: x' = plant(x, u), the system actually stepped; default `dynamics(x, u, 0)`.
+      initial_iterations: iterations of a first solve from U_init before the first control (0: none).
+      shift_fill: "last" or "zero", how the freed last control of the shifted plan is filled.
+      lower, upper, regularization, qp_iterations: as for `ilqr` (bounds must broadcast to [H, m]).
+      **solver: `ilqr`'s traced options but `delta_init` (cost_tol, grad_tol, mu_init, mu_min,
+        mu_max, mu_factor, alphas, accept_ratio), with its defaults.
+
+    Returns:
+      `MPCResult`.
+    """
+    check_static(iterations_per_step, regularization, qp_iterations)
+    if shift_fill not in _SHIFT_FILLS:
+        raise ValueError(f"shift_fill={shift_fill!r}; expected one of {_SHIFT_FILLS}")
+    for name, v, low in (
+        ("steps", steps, 1),
+        ("iterations_per_step", iterations_per_step, 1),
+        ("initial_iterations", initial_iterations, 0),
+    ):
+        if not isinstance(v, int) or isinstance(v, bool) or v < low:
+            raise ValueError(f"{name}={v!r}; expected an int >= {low}")
+    x0, U_init = jnp.asarray(x0), jnp.asarray(U_init)
+    if x0.ndim not in (1, 2):
+        raise ValueError(f"x0 must be [n] or [B, n], got shape {x0.shape}")
+    batched = x0.ndim == 2
+    per_episode = batched and U_init.ndim == 3
+    if U_init.ndim - per_episode == 1:
+        if horizon is None:
+            raise ValueError(f"U_init has shape {U_init.shape} (one control): pass horizon")
+        U_init = jnp.broadcast_to(U_init[..., None, :], (*U_init.shape[:-1], horizon, U_init.shape[-1]))
+    elif U_init.ndim - per_episode != 2:
+        raise ValueError(f"U_init must be [H, m], [B, H, m] or [m], got shape {U_init.shape}")
+    if per_episode and U_init.shape[0] != x0.shape[0]:
+        raise ValueError(f"x0 has {x0.shape[0]} episodes but U_init has {U_init.shape[0]}")
+    if horizon is not None and U_init.shape[-2] != horizon:
+        raise ValueError(f"horizon={horizon} but U_init has {U_init.shape[-2]} steps")
+    dtype = jnp.result_type(x0, U_init, jnp.float32)
+    x0, U_init = x0.astype(dtype), U_init.astype(dtype)
+    lower, upper = check_bounds(lower, upper, *U_init.shape[-2:], dtype)
+    if "delta_init" in solver:
+        raise TypeError("mpc starts every episode with delta_init = 1; it is not an option here")
+    opts = make_options(dtype, **solver)
+    run = partial(
+        _mpc,
+        dynamics,
+        cost,
+        lower=lower,
+        upper=upper,
+        opts=opts,
+        steps=steps,
+        iterations_per_step=iterations_per_step,
+        plant=plant,
+        initial_iterations=initial_iterations,
+        shift_fill=shift_fill,
+        regularization=regularization,
+        qp_iterations=qp_iterations,
+    )
+    if batched:
+        return jax.vmap(run, in_axes=(0, 0 if per_episode else None))(x0, U_init)
+    return run(x0, U_init)
+
+
+@partial(
+    jax.jit,
+    static_argnames=(
+        "dynamics",
+        "cost",
+        "steps",
+        "iterations_per_step",
+        "plant",
+        "initial_iterations",
+        "shift_fill",
+        "regularization",
+        "qp_iterations",
+    ),
+)
+def _mpc(
+    dynamics,
+    cost,
+    x0,
+    U,
+    *,
+    lower,
+    upper,
+    opts: Options,
+    steps,
+    iterations_per_step,
+    plant,
+    initial_iterations,
+    shift_fill,
+    regularization,
+    qp_iterations,
+) -> MPCResult:
+    """One MPC episode on checked arguments (x0 [n], U [H, m])."""
+    if plant is None:
+        plant = lambda x, u: dynamics(x, u, jnp.int32(0))
+    solve_from = partial(
+        solve,
+        dynamics,
+        cost,
+        lower=lower,
+        upper=upper,
+        regularization=regularization,
+        qp_iterations=qp_iterations,
+        final_backward=False,
+    )
+    dtype = x0.dtype
+    # One compiled solve serves the first solve (`initial_iterations` from U, before any control) and
+    # the per-step ones: the first is step −1 of the scan, which applies no control and keeps its plan
+    # unshifted. Two call sites would put every copy of the dynamics (rollout, linearisation, line
+    # search) into the program twice, which for MJX physics is most of the compile time.
+    first = 1 if initial_iterations > 0 else 0
+    most = max(initial_iterations, iterations_per_step)
+
+    def step(carry, i):
+        x, U, mu, delta = carry
+        warm = i < 0  # the first solve
+        iterations = jnp.where(warm, initial_iterations, iterations_per_step)
+        res = solve_from(
+            x, U, opts=opts._replace(mu_init=mu, delta_init=delta), max_iterations=most, limit=iterations
+        )
+        failed = res.reason == Reason.MU_MAX  # start the next solve afresh
+        mu, delta = jnp.where(failed, opts.mu_init, res.mu), jnp.where(failed, opts.delta_init, res.delta)
+        u = res.U[0]
+        fill = res.U[-1:] if shift_fill == "last" else jnp.zeros_like(res.U[-1:])
+        x_next = jnp.where(warm, x, jnp.asarray(plant(x, u), dtype))
+        U_next = jnp.where(warm, res.U, jnp.concatenate([res.U[1:], fill]))
+        out = (
+            x,
+            u,
+            jnp.asarray(cost(x, u, jnp.int32(0)), dtype),
+            res.cost,
+            res.mu,
+            res.iterations,
+            res.reason,
+        )
+        return (x_next, U_next, mu, delta), out
+
+    init = (x0, U, opts.mu_init, opts.delta_init)
+    (xT, plan, _, _), outs = lax.scan(step, init, jnp.arange(-first, steps, dtype=jnp.int32))
+    X, U, c, pc, mus, its, reasons = (o[first:] for o in outs)
+    return MPCResult(jnp.concatenate([X, xT[None]]), U, c, pc, mus, its, reasons, plan)

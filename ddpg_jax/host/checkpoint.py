@@ -1,0 +1,156 @@
+"""Full-state checkpoints with orbax: the whole `TrainState` carry plus the config as JSON.
+
+A checkpoint holds everything a run needs to continue bitwise-identically: actor, critic, targets,
+optimiser states, batch-norm statistics, replay arrays and insert index, env and noise states,
+keys and counters, and a plug-in's state. Orbax writes each step to a temporary directory and
+renames it when complete, so a process killed mid-save leaves the previous finalised step loadable.
+Nothing is pickled.
+
+Carry formats (the `format` of the JSON metadata; absent means 1):
+- 1: `TrainState` without the plug-in field, and model-based NAF's carry as `MBTrainState`, the
+  same fields with the model-based state in `mb`;
+- 2: `TrainState` with `ext` (None without a plug-in; the model-based state otherwise).
+Both restore onto a format-2 target: `restore` reads the stored tree's top-level names and asks
+orbax for the layout that is on disk.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import jax
+import orbax.checkpoint as ocp
+
+from ddpg_jax.host.rundir import CHECKPOINTS
+
+CARRY_FORMAT = 2
+
+
+class Checkpointer:
+    """Save/restore the carry under `run_dir/checkpoints/<step>`; keeps the last `keep`."""
+
+    def __init__(self, run_dir: str | Path, keep: int = 3, *, asynchronous: bool = False):
+        self.directory = Path(run_dir).resolve() / CHECKPOINTS
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=keep, create=True, enable_async_checkpointing=asynchronous
+        )
+        self.manager = ocp.CheckpointManager(self.directory, options=options)
+
+    def save(self, step: int, state: Any, meta: dict[str, Any]) -> None:
+        """Save `state` at `step` (the env-step count) with JSON metadata (host counters, config)."""
+        meta = {"format": CARRY_FORMAT, **meta}
+        self.manager.save(
+            step,
+            args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
+        )
+
+    def wait(self) -> None:
+        self.manager.wait_until_finished()
+
+    def latest_step(self) -> int | None:
+        return self.manager.latest_step()
+
+    def restore(self, abstract_state: Any, step: int | None = None) -> tuple[Any, dict[str, Any]]:
+        """Restore onto the structure of `abstract_state` (e.g. `jax.eval_shape(trainer.init, ...)`),
+        on this machine's devices whatever machine wrote it (a GPU checkpoint restores on a CPU)."""
+        step = self.manager.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"no finalised checkpoint in {self.directory}")
+        # Every leaf restores onto this process's first device unless the caller gave a sharding:
+        # without one, orbax would rebuild the saving machine's topology (a GPU checkpoint then
+        # fails to load on a CPU with "Topology mismatch").
+        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+
+        def target_leaf(x):
+            sharding = getattr(x, "sharding", None) or device
+            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
+
+        target = jax.tree.map(target_leaf, abstract_state)
+        target, rebuild = _stored_layout(target, self._stored_names(step))
+        out = self.manager.restore(
+            step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore())
+        )
+        return rebuild(out["state"]), dict(out["meta"])
+
+    def _metadata(self, step: int):
+        try:
+            return ocp.StandardCheckpointHandler().metadata(self.directory / str(step) / "state")
+        except Exception:  # noqa: BLE001 - another orbax layout: the callers fall back
+            return None
+
+    def _stored_names(self, step: int) -> set[str] | None:
+        """Top-level names of the tree stored at `step` (None when orbax gives no metadata)."""
+        tree = getattr(self._metadata(step), "tree", None)
+        return set(tree) if isinstance(tree, dict) else None
+
+    def stored_width(self, step: int | None = None) -> int | None:
+        """The leading (run) axis of the carry stored at `step` (default: the latest), read from
+        orbax's array metadata without restoring anything; None if there is no step or no metadata."""
+        step = self.manager.latest_step() if step is None else step
+        if step is None:
+            return None
+        tree = self._metadata(step)
+        if tree is None:
+            return None
+        shapes = [
+            leaf.shape
+            for leaf in jax.tree.leaves(tree, is_leaf=lambda x: hasattr(x, "shape"))
+            if getattr(leaf, "shape", None)
+        ]
+        return int(shapes[0][0]) if shapes else None
+
+    def restore_runs(self, abstract_of, widths) -> tuple[Any, dict[str, Any], int]:
+        """Restore a carry whose leading axis holds runs, at the width it was stored at: `abstract_of(w)`
+        is the abstract carry of w runs, `widths` the widths that may be stored. A carry is written at
+        its program's width (`run.program_width`: two runs per device at least on CPU, one on GPU), so
+        a GPU run resumed on a CPU, or a run written before that padding, is stored at another width
+        than the one asked for. The stored width (`stored_width`) is tried first, then the others in
+        turn. Returns (state, meta, the width it was stored at); re-raises the first error if none
+        fits."""
+        stored = self.stored_width()
+        order = sorted(dict.fromkeys(widths), key=lambda w: w != stored)  # stable: the stored one first
+        errors = []
+        for w in order:
+            try:
+                state, meta = self.restore(abstract_of(w))
+                return state, meta, w
+            except ValueError as err:  # orbax: "Requested shape ... is not compatible with the stored shape"
+                errors.append(err)
+        raise errors[0]
+
+    def close(self) -> None:
+        self.manager.wait_until_finished()
+        self.manager.close()
+
+
+def has_checkpoint(run_dir: str | Path) -> bool:
+    directory = Path(run_dir) / CHECKPOINTS
+    return directory.is_dir() and any(p.name.isdigit() for p in directory.iterdir())
+
+
+def latest_env_steps(run_dir: str | Path) -> int | None:
+    """The env steps of the last finalised checkpoint (steps are named by them), or None."""
+    directory = Path(run_dir) / CHECKPOINTS
+    steps = [int(p.name) for p in directory.iterdir() if p.name.isdigit()] if directory.is_dir() else []
+    return max(steps, default=None)
+
+
+def _stored_layout(target: Any, stored: set[str] | None) -> tuple[Any, Any]:
+    """(the restore target in the layout on disk, a function from what orbax returns to `target`'s
+    type). A format-1 carry lacks `ext`: a plain run's has no such field, a model-based run's
+    calls it `mb`."""
+    fields = getattr(type(target), "_fields", ())
+    if "ext" not in fields or stored is None or "ext" in stored:
+        return target, lambda state: state
+    as_dict = target._asdict()
+    ext = as_dict.pop("ext")
+    legacy = "mb" if "mb" in stored else None
+    if legacy is not None:
+        as_dict[legacy] = ext
+
+    def rebuild(state: dict) -> Any:
+        values = {k: state[k] for k in fields if k != "ext"}
+        return type(target)(**values, ext=state[legacy] if legacy is not None else None)
+
+    return as_dict, rebuild

@@ -1,0 +1,333 @@
+"""Host driver: compile a run's programs, call the chunk repeatedly, log, checkpoint, guard against NaN.
+
+Between two compiled chunks the host does only what it must: one `device_get` of the chunk's scalar
+metrics, the progress bar, metrics.jsonl / TensorBoard lines (`host.logger`), checkpoints
+(`host.checkpoint`), and the non-finite check. Nothing inside a chunk leaves the device. The run
+directory's files are written through `host.rundir`.
+
+R runs of one `Config` (seeds, a sweep's traced points) are one vmapped program; a single run is
+the case R = 1 of the same code path. The run axis is padded (`program_width`) to a multiple of the
+device count when sharding, and on CPU to two runs per device at least, so that a run's bits do not
+depend on how many runs share its program; padding repeats the last run and is discarded. With
+several devices the axis is sharded over a 1-D mesh named `train.RUN_AXIS`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import platform
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from ddpg_jax import agents
+from ddpg_jax.config import Config, ConfigError, HParams, MBConfig, validate
+from ddpg_jax.host import rundir
+from ddpg_jax.host.checkpoint import Checkpointer, has_checkpoint
+from ddpg_jax.host.logger import Logger, NonFiniteError, first_non_finite, log_line, progress_bar, to_host
+from ddpg_jax.host.plots import plot_run
+from ddpg_jax.model_based import make_plugin
+from ddpg_jax.train import RUN_AXIS, Trainer, make_train
+
+
+def enable_compilation_cache(path: str | None = None) -> str:
+    """Turn on JAX's persistent compilation cache (a second identical run starts fast)."""
+    path = path or os.environ.get("DDPG_JAX_CACHE") or str(Path.home() / ".cache" / "ddpg-jax" / "xla")
+    Path(path).mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    return path
+
+
+def make_env(cfg: Config):
+    """Build the task, turning an unknown name or bad override into a one-line `ConfigError`."""
+    overrides = {"episode_length": cfg.episode_length} if cfg.episode_length else {}
+    try:
+        return envs.make(cfg.env, **overrides)
+    except ValueError as err:
+        raise ConfigError(str(err).splitlines()[0]) from None
+
+
+def build_trainer(cfg: Config, env: Any, mb: MBConfig | None = None) -> Trainer:
+    """The loop's pure functions for `cfg` on `env` — with model-based NAF's plug-in when `mb` is
+    given. Validates eagerly (raises `ConfigError`); compiles nothing."""
+    agent = agents.get(cfg.algo)
+    plugin = None if mb is None else make_plugin(cfg, mb, env, agent)
+    return make_train(cfg, env, agent, plugin)
+
+
+def prepare_dir(out: str | Path, *, overwrite: bool) -> Path:
+    """Create the run directory; refuse to replace an existing run unless `overwrite`."""
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise ConfigError(f"{out} already holds a run; pass --overwrite to replace it")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def versions() -> dict[str, str]:
+    import flax
+    import mujoco
+    import optax
+
+    return {
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "flax": flax.__version__,
+        "optax": optax.__version__,
+        "mujoco": mujoco.__version__,
+        "device": str(jax.devices()[0].device_kind),
+        "backend": jax.default_backend(),
+    }
+
+
+@dataclasses.dataclass
+class RunSpec:
+    """One run of a group: its seed, its traced hyperparameters (scalars) and its run directory."""
+
+    seed: int
+    hp: HParams
+    out: Path
+
+
+@dataclasses.dataclass
+class RunResult:
+    summary: dict[str, Any]
+    state: Any
+
+
+def train_run(
+    cfg: Config,
+    hp: HParams,
+    *,
+    seed: int,
+    out: str | Path,
+    overwrite: bool = False,
+    progress: bool = True,
+    plots: bool = True,
+    resume: bool = False,
+    mb: MBConfig | None = None,
+) -> RunResult:
+    """Train one run end to end and write its run directory. Raises ConfigError / NonFiniteError.
+
+    `mb` switches on NAF's model-based acceleration.
+    """
+    validate(cfg, hp)
+    out = Path(out)
+    if resume and not has_checkpoint(out):
+        raise ConfigError(f"{out} holds no checkpoint to resume from")
+    env = make_env(cfg)
+    trainer = build_trainer(cfg, env, mb)
+    spec = RunSpec(seed=seed, hp=hp, out=out)
+    if not resume:
+        prepare_dir(out, overwrite=overwrite)
+        rundir.write_config(out, cfg, hp, seed, mb=mb, versions=versions())
+    summaries, state = drive(
+        cfg, env, [spec], out, resume=resume, progress=progress, plots=plots, trainer=trainer
+    )
+    return RunResult(summary=summaries[0], state=state)
+
+
+def stack_hparams(hps: list[HParams]) -> HParams:
+    """[R] arrays from R scalar HParams."""
+    return jax.tree.map(lambda *v: jnp.asarray(np.array(v, np.float32)), *hps)
+
+
+# On CPU a compiled program holds at least this many runs per device. XLA simplifies an axis of size
+# 1 away (degenerate dimensions), which changes the layouts and reduction orders it picks, so seed k
+# run alone differed from seed k among others in the last bits (~1e-9 after one update with layer
+# norm or TD3's twin critics); for every width >= 2 the bits agree (checked 2, 3, 5 and 8 wide). The
+# extra run repeats the last one and is discarded. Not on GPU, where runs are equal to a tolerance
+# only and a second copy would double a solo run's memory.
+MIN_RUNS_PER_DEVICE_CPU = 2
+
+
+def min_runs_per_device() -> int:
+    """Runs per device the compiled program holds at least (2 on CPU, 1 elsewhere)."""
+    return MIN_RUNS_PER_DEVICE_CPU if jax.default_backend() == "cpu" else 1
+
+
+def program_width(
+    num: int, pad_to: int | None = None, devices: int = 1, per_device: int | None = None
+) -> int:
+    """Runs in the compiled program for `num` runs: at least `pad_to`, at least `per_device` (default
+    `min_runs_per_device()`) per device, and a multiple of `devices` (padding, never a failure inside XLA)."""
+    per_device = min_runs_per_device() if per_device is None else per_device
+    width = max(num, pad_to or num, per_device * devices)
+    return width + -width % devices
+
+
+def run_sharding(width: int):
+    """NamedSharding over the leading run axis when several devices are present, else None."""
+    devices = jax.devices()
+    if len(devices) == 1:
+        return None
+    if width % len(devices):
+        raise ConfigError(f"{width} runs do not divide over {len(devices)} devices; pad to a multiple of it")
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    return NamedSharding(Mesh(np.array(devices), (RUN_AXIS,)), PartitionSpec(RUN_AXIS))
+
+
+def compile_all(lowered: list[Any]) -> list[Any]:
+    """Compile several lowered programs at once: XLA compiles outside the GIL, so the four programs
+    of a run (init, warm-up, chunk, evaluation — each holding its own copy of the physics) build in
+    parallel threads. Compiled code does not depend on it: the same HLO gives the same executable."""
+    if len(lowered) == 1 or os.environ.get("DDPG_JAX_SERIAL_COMPILE") == "1":
+        return [low.compile() for low in lowered]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=len(lowered)) as pool:
+        return list(pool.map(lambda low: low.compile(), lowered))
+
+
+def drive(
+    cfg: Config,
+    env: Any,
+    runs: list[RunSpec],
+    state_dir: Path,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    plots: bool = True,
+    pad_to: int | None = None,
+    shard: bool = True,
+    trainer: Trainer | None = None,
+) -> tuple[list[dict[str, Any]], Any]:
+    """Run R runs of one Config as one vmapped program; checkpoints go to `state_dir/checkpoints`.
+
+    Each run's records go to its own directory (`RunSpec.out`). See the module docstring for the
+    run axis' width and sharding. Returns the runs' summaries and the final carry.
+    """
+    cache_dir = enable_compilation_cache()
+    trainer = trainer or build_trainer(cfg, env)
+    num = len(runs)
+    devices = len(jax.devices()) if shard else 1
+    width = program_width(num, pad_to, devices)
+    padded = runs + [runs[-1]] * (width - num)
+    keys = jnp.stack([jax.random.key(r.seed) for r in padded])
+    hps = stack_hparams([r.hp for r in padded])
+    sharding = run_sharding(width) if shard else None
+
+    def place(tree):
+        return tree if sharding is None else jax.device_put(tree, sharding)
+
+    keys, hps = place(keys), place(hps)
+    jit = functools.partial(jax.jit, out_shardings=sharding) if sharding is not None else jax.jit
+    t0 = time.perf_counter()
+    v_init = jax.vmap(trainer.init)
+    abstract = jax.eval_shape(v_init, keys, hps)
+    lowered = [
+        jit(v_init).lower(keys, hps),
+        # The run axis is named so that a plug-in can take a `lax.cond` branch when any run needs
+        # it (`model_based.branch`) instead of computing both branches under vmap.
+        jit(jax.vmap(trainer.warmup, axis_name=RUN_AXIS), donate_argnums=0).lower(abstract, hps),
+        jit(jax.vmap(trainer.chunk, axis_name=RUN_AXIS), donate_argnums=0).lower(abstract, hps),
+        jit(jax.vmap(trainer.evaluate)).lower(abstract, hps),
+    ]
+    init, warmup, chunk, evaluate = compile_all(lowered)
+    compile_s = time.perf_counter() - t0
+
+    ckpt = Checkpointer(state_dir, keep=cfg.keep_checkpoints)
+    loggers = [Logger(r.out) for r in runs]
+    env_steps_per_chunk = cfg.steps_per_chunk * cfg.num_envs
+    warmup_steps = cfg.warmup_iterations * cfg.num_envs
+    start_chunk = 0
+    histories: list[list[dict[str, Any]]] = [[] for _ in runs]
+    if resume:
+
+        def abstract_of(w):
+            idx = np.minimum(np.arange(w), num - 1)
+            return jax.eval_shape(v_init, keys[idx], jax.tree.map(lambda x: x[idx], hps))
+
+        legacy = program_width(num, pad_to, devices, per_device=1)  # before the CPU minimum; a GPU run
+        state, meta, stored = ckpt.restore_runs(abstract_of, [width, legacy, num])
+        if stored != width:  # keep the real runs, pad with copies of the last (exact: same seed, same hp)
+            state = jax.tree.map(lambda x: x[np.minimum(np.arange(width), num - 1)], state)
+        state = place(state)
+        start_chunk = int(meta["chunks_done"])
+        histories = meta["histories"]
+        done_steps = warmup_steps + start_chunk * env_steps_per_chunk
+        for r in runs:
+            rundir.truncate_metrics(r.out, done_steps)
+    else:
+        state = warmup(init(keys, hps), hps)
+        # A first checkpoint before any update: a run never ends without one to fall back to.
+        ckpt.save(warmup_steps, state, {"chunks_done": 0, "histories": histories})
+
+    bar = progress_bar(progress, total=cfg.num_chunks, initial=start_chunk, desc=cfg.env)
+    train_s = 0.0
+    try:
+        for c in range(start_chunk, cfg.num_chunks):
+            t_chunk = time.perf_counter()
+            state, metrics = chunk(state, hps)
+            state, evaluation = evaluate(state, hps)
+            metrics = jax.device_get({**metrics, **evaluation})
+            dt = time.perf_counter() - t_chunk
+            train_s += dt
+            env_steps = warmup_steps + (c + 1) * env_steps_per_chunk
+            for i, (run, logger) in enumerate(zip(runs, loggers, strict=False)):
+                m = to_host({k: v[i] for k, v in metrics.items()})
+                bad = first_non_finite(m)
+                if bad is not None:
+                    where = f" (run seed {run.seed} in {run.out})" if num > 1 else ""
+                    raise NonFiniteError(
+                        f"non-finite value in {bad} at env step {env_steps}{where}; "
+                        f"last good checkpoint kept in {ckpt.directory}"
+                    )
+                logger.write(log_line(m, env_steps, env_steps_per_chunk / dt, time.perf_counter() - t0))
+                histories[i].append(
+                    {
+                        "step": env_steps,
+                        "return": m["eval/episodic_return"],
+                        "q": m["eval/q_initial"],
+                        "disc": m["eval/discounted_returns"],
+                    }
+                )
+            if (c + 1) % cfg.checkpoint_every == 0 or c + 1 == cfg.num_chunks:
+                ckpt.save(env_steps, state, {"chunks_done": c + 1, "histories": histories})
+            if bar is not None:
+                returns = [h[-1]["return"] for h in histories]
+                bar.set_postfix(
+                    SPS=f"{num * env_steps_per_chunk / dt:.0f}", eval_return=f"{np.mean(returns):.1f}"
+                )
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+        for logger in loggers:
+            logger.close()
+        ckpt.close()
+
+    summaries = []
+    device = versions()["device"]
+    for run, history in zip(runs, histories, strict=True):
+        summary = {
+            "env": cfg.env,
+            "algo": cfg.algo,
+            "preset": cfg.preset,
+            "seed": run.seed,
+            "final_eval_return": history[-1]["return"] if history else float("nan"),
+            "best_eval_return": max((h["return"] for h in history), default=float("nan")),
+            "env_steps": warmup_steps + cfg.num_chunks * env_steps_per_chunk,
+            "train_seconds": train_s,
+            "compile_seconds": compile_s,
+            "runs_in_program": num,
+            "device": device,
+            "compilation_cache": cache_dir,
+        }
+        rundir.write_summary(run.out, summary)
+        summaries.append(summary)
+        if plots:
+            plot_run(run.out, history, title=f"{cfg.algo} on {cfg.env} (seed {run.seed})")
+    return summaries, state

@@ -1,0 +1,84 @@
+"""What the host does with a chunk's metrics: the non-finite guard, metrics.jsonl and TensorBoard
+lines, and the progress bar."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from ddpg_jax.host.rundir import METRICS, TENSORBOARD
+
+
+class NonFiniteError(RuntimeError):
+    """Raised when a chunk produced non-finite losses or parameters (exit code 3)."""
+
+
+def to_host(metrics: dict[str, Any]) -> dict[str, Any]:
+    """Metrics as Python floats (scalars) and lists (arrays)."""
+    out = {}
+    for k, v in jax.device_get(metrics).items():
+        v = np.asarray(v)
+        out[k] = v.tolist() if v.ndim else float(v)
+    return out
+
+
+def first_non_finite(metrics: dict[str, Any]) -> str | None:
+    """Name of the first metric that is non-finite (or of the parameter health flag), else None."""
+    if metrics.get("health/params_finite", 1.0) < 1.0:
+        return "parameters (health/params_finite)"
+    for k, v in metrics.items():
+        if not np.all(np.isfinite(np.asarray(v, dtype=np.float64))):
+            return k
+    return None
+
+
+def log_line(metrics: dict[str, Any], env_steps: int, sps: float, wall: float) -> dict[str, Any]:
+    """The metrics.jsonl object of one chunk, CleanRL-style keys (and model-based NAF's `mb/` counters);
+    `wall` counts compile time too."""
+    line: dict[str, Any] = {"step": env_steps, "charts/SPS": sps, "charts/wall_seconds": wall}
+    episodes = metrics.get("charts/episodes", 0.0)
+    if episodes > 0:
+        line["charts/episodic_return"] = metrics["charts/episodic_return_sum"] / episodes
+    for k, v in metrics.items():
+        if k.startswith(("losses/", "eval/", "mb/")) and k != "losses/actor_updated":
+            line[k] = v
+    return line
+
+
+class Logger:
+    """metrics.jsonl (append, flushed every line) and TensorBoard scalars of one run directory."""
+
+    def __init__(self, run_dir: Path, *, tensorboard: bool = True):
+        self.file = open(Path(run_dir) / METRICS, "a")  # noqa: SIM115 - closed in close()
+        self.writer = None
+        if tensorboard:
+            from tensorboardX import SummaryWriter  # imports protobuf: only for runs that log
+
+            self.writer = SummaryWriter(str(Path(run_dir) / TENSORBOARD))
+
+    def write(self, line: dict[str, Any]) -> None:
+        self.file.write(json.dumps(line) + "\n")
+        self.file.flush()
+        if self.writer is not None:
+            for k, v in line.items():
+                if k != "step" and isinstance(v, float):
+                    self.writer.add_scalar(k, v, line["step"])
+
+    def close(self) -> None:
+        self.file.close()
+        if self.writer is not None:
+            self.writer.close()
+
+
+def progress_bar(enabled: bool, total: int, initial: int, desc: str):
+    """A tqdm bar over chunks on stderr, or None."""
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit="chunk", file=sys.stderr, dynamic_ncols=True)

@@ -1,0 +1,72 @@
+"""How many runs fit on a device: the memory a run's carry needs, and the sweep's groups.
+
+Before compiling, a sweep estimates the memory one run needs (the replay buffer dominates) and
+splits its run axis into sequential groups that fit, or is refused with a one-line message.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+from typing import Any
+
+import jax
+
+from ddpg_jax.config import Config, ConfigError, HParams
+from ddpg_jax.replay import bytes_per_transition
+
+
+def bytes_per_run(cfg: Config, obs_dim: int, act_dim: int, episode_length: int) -> int:
+    """Device bytes one run's carry needs: replay (dominant) + networks, targets, Adam moments, envs."""
+    replay = bytes_per_transition(obs_dim, act_dim, episode_length) * cfg.replay_capacity
+    widths = [obs_dim, *cfg.actor_hidden, act_dim]
+    actor = sum((a + 1) * b for a, b in itertools.pairwise(widths))
+    cwidths = [obs_dim, cfg.critic_hidden[0], cfg.critic_hidden[0] + act_dim, *cfg.critic_hidden[1:], 1]
+    critic = sum((a + 1) * b for a, b in itertools.pairwise(cwidths)) * (2 if cfg.twin_critics else 1)
+    params = 4 * (actor + critic) * 4  # online, target, two Adam moments; float32
+    # Activations of one update (batch × widest layer, a few copies) and the env states.
+    work = 4 * cfg.batch_size * max(widths + cwidths) * 16 + 4 * cfg.num_envs * 4096
+    return int(replay + params + work)
+
+
+def carry_bytes(trainer: Any, hp: HParams) -> int:
+    """Bytes of one run's carry (`trainer.init`'s output), from its abstract shapes; traces, never runs."""
+    abstract = jax.eval_shape(trainer.init, jax.random.key(0), hp)
+    return int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(abstract) if hasattr(x, "dtype")))
+
+
+def available_bytes(limit_gb: float | None) -> int:
+    if limit_gb is not None:
+        return int(limit_gb * 2**30)
+    stats = jax.devices()[0].memory_stats() or {}
+    if "bytes_limit" in stats:
+        return int(0.9 * (stats["bytes_limit"] - stats.get("bytes_in_use", 0)))
+    return int(0.7 * os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES"))
+
+
+def group_sizes(num_runs: int, per_run: int, available: int, devices: int, per_device: int = 1) -> list[int]:
+    """Split `num_runs` into sequential groups that fit in `available` bytes, sizes a multiple of `devices`.
+
+    Groups are padded to equal width (one compile serves them all), and a program holds at least
+    `per_device` runs per device (`driver.min_runs_per_device()`: 2 on CPU). Raises ConfigError if that
+    smallest program does not fit.
+    """
+    fit = available // max(per_run, 1)
+    fit -= fit % devices
+    if fit < devices * per_device:
+        gib = per_run / 2**30
+        raise ConfigError(
+            f"{per_device} run(s) per device need ~{per_device * gib:.2f} GiB per device but only "
+            f"{available / 2**30:.2f} GiB is available (for {devices} device(s)); "
+            "lower replay_capacity or num_envs"
+        )
+    groups = math.ceil(num_runs / fit)
+    width = math.ceil(num_runs / groups)
+    width += -width % devices
+    sizes = []
+    left = num_runs
+    while left > 0:
+        sizes.append(min(width, left))
+        left -= width
+    return sizes

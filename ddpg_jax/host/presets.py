@@ -1,0 +1,118 @@
+"""Presets: functions `(env, algo) -> (Config, HParams)`, the recipes a run starts from.
+
+* `paper` — Lillicrap et al. 2015 exactly (and the NAF paper's settings where it speaks, for NAF);
+* `fast` — tuned for wall-clock on one GPU (many envs, layer norm, Gaussian noise);
+* `td3` — Fujimoto et al. 2018.
+
+`--set KEY=VALUE` (`host.overrides`) then changes single fields of either.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from ddpg_jax.agents import naf
+from ddpg_jax.config import ALGOS, CONFIG_KEYS, HPARAM_KEYS, PRESETS, Config, ConfigError, HParams
+
+
+def paper(env: str, algo: str = "ddpg") -> tuple[Config, HParams]:
+    """Lillicrap et al. 2015, §7 ("Experiment details"), exactly.
+
+    400-300 ReLU, Adam 1e-4 / 1e-3, critic L2 1e-2, gamma 0.99, tau 0.001, minibatch 64, replay 1e6,
+    batch norm, OU(theta 0.15, sigma 0.2), one env and one update per env step.
+    """
+    cfg = Config(
+        env=env,
+        algo=algo,
+        preset="paper",
+        total_steps=1_000_000,
+        num_envs=1,
+        batch_size=64,
+        replay_capacity=1_000_000,
+        warmup_steps=10_000,
+        updates_per_step=1,
+        norm="batch",
+        noise="ou",
+        eval_every=10_000,
+        eval_episodes=10,
+    )
+    return cfg, HParams()
+
+
+def fast(env: str, algo: str = "ddpg") -> tuple[Config, HParams]:
+    """Tuned for wall-clock on one GPU: many envs, layer norm, Gaussian noise, UTD 1/8.
+
+    Chosen by measurement on an H100 (benchmarks/RESULTS.md): on cartpole_swingup the update kernel
+    runs at ~5 K updates/s whatever the env count, so env steps/s grow with num_envs at a fixed
+    update-to-data ratio; 128 envs × 16 updates per step reached return 800 after 245 K env steps,
+    13 s of training. The same preset is the default CPU job (`make train`).
+    """
+    cfg = Config(
+        env=env,
+        algo=algo,
+        preset="fast",
+        total_steps=300_000,
+        num_envs=128,
+        batch_size=256,
+        replay_capacity=1_000_000,
+        warmup_steps=5_000,
+        updates_per_step=16,
+        actor_hidden=(256, 256),
+        critic_hidden=(256, 256),
+        norm="layer",
+        noise="gaussian",
+        eval_every=10_000,
+        eval_episodes=8,
+    )
+    # Learning rates 1e-3 and tau 0.01: on the CPU default job (150 K steps, seed 0) these reached
+    # 689 where 3e-4 / 0.005 (the setting of the GPU rows in RESULTS.md) peaked at 237.
+    hp = HParams(actor_lr=1e-3, critic_lr=1e-3, critic_weight_decay=0.0, tau=1e-2, noise_sigma=0.2)
+    return cfg, hp
+
+
+def td3(env: str, algo: str = "td3") -> tuple[Config, HParams]:
+    """Fujimoto et al. 2018: twin critics, target policy smoothing, delayed actor updates.
+
+    The TD3 paper's settings: 400-300, Adam 1e-3 for both, batch 100, tau 0.005, Gaussian exploration
+    sigma 0.1, target noise 0.2 clipped at 0.5, policy delay 2, no batch norm, no weight decay.
+    """
+    cfg = Config(
+        env=env,
+        algo="td3",
+        preset="td3",
+        total_steps=1_000_000,
+        num_envs=1,
+        batch_size=100,
+        replay_capacity=1_000_000,
+        warmup_steps=10_000,
+        updates_per_step=1,
+        norm="none",
+        noise="gaussian",
+        twin_critics=True,
+        policy_delay=2,
+        target_smoothing=True,
+        eval_every=10_000,
+        eval_episodes=10,
+    )
+    hp = HParams(actor_lr=1e-3, critic_lr=1e-3, critic_weight_decay=0.0, tau=5e-3, noise_sigma=0.1)
+    return cfg, hp
+
+
+_PRESETS = {"paper": paper, "fast": fast, "td3": td3}
+
+
+def make_preset(preset: str, env: str, algo: str) -> tuple[Config, HParams]:
+    """Return the preset's (Config, HParams) for `env` and `algo`; TD3 switches get set for td3."""
+    if preset not in _PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    if algo not in ALGOS:
+        raise ConfigError(f"unknown algo {algo!r}; choose one of {', '.join(ALGOS)}")
+    cfg, hp = _PRESETS[preset](env, algo)
+    cfg = dataclasses.replace(cfg, algo=algo)
+    if algo == "naf" and preset == "paper":
+        over = naf.PAPER_DEFAULTS
+        cfg = dataclasses.replace(cfg, **{k: v for k, v in over.items() if k in CONFIG_KEYS})
+        hp = hp._replace(**{k: v for k, v in over.items() if k in HPARAM_KEYS})
+    if algo == "td3" and preset != "td3":
+        cfg = dataclasses.replace(cfg, twin_critics=True, policy_delay=2, target_smoothing=True)
+    return cfg, hp

@@ -1,0 +1,206 @@
+"""Sweeps: seeds × a grid of hyperparameters as vmapped compiled programs; and resuming runs and sweeps.
+
+Grid keys that are traced (`HParams`: learning rates, τ, γ, noise, weight decay, …) and the seeds
+become one run axis of one compiled program. Keys of the static `Config` or `MBConfig` (shapes,
+loop lengths, program switches) change the program: each of their combinations is a separate
+compile, run one after another, each still vmapped over its seeds and traced values. The run axis
+is split into groups that fit in memory (`host.memory`) and, with several devices, sharded over
+them (`host.driver`). The sweep directory's layout is `host.rundir`'s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import jax
+
+from ddpg_jax.config import Config, ConfigError, MBConfig, validate
+from ddpg_jax.host import driver, memory, rundir
+from ddpg_jax.host.checkpoint import has_checkpoint, latest_env_steps
+from ddpg_jax.host.overrides import apply_sets, combos, label_of, parse_grid, split_static
+from ddpg_jax.host.presets import make_preset
+from ddpg_jax.train import episode_length
+
+
+def run_sweep(
+    *,
+    env: str,
+    algo: str,
+    preset: str,
+    seeds: int,
+    out: str | Path,
+    grid: list[str] = (),
+    sets: list[str] = (),
+    model_based: bool = False,
+    overwrite: bool = False,
+    memory_limit_gb: float | None = None,
+    progress: bool = True,
+    record: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Run seeds 0 … seeds-1 of every grid point; returns {dir, runs, groups, index}.
+
+    Every program is built (and so validated) before the directory is touched or anything
+    compiles. `record` (e.g. the command's arguments) is kept in sweep.json as `args`.
+    """
+    if seeds < 1:
+        raise ConfigError(f"--seeds={seeds}; must be >= 1")
+    base_cfg, base_hp = make_preset(preset, env, algo)
+    base_cfg, base_hp, base_mb = apply_sets(
+        base_cfg, base_hp, MBConfig() if model_based else None, list(sets)
+    )
+    static, traced = parse_grid(list(grid), base_cfg, base_mb)
+    plan = []
+    for s_point in combos(static):
+        cfg_point, mb_point = split_static(s_point)
+        cfg = dataclasses.replace(base_cfg, **cfg_point)
+        mb = dataclasses.replace(base_mb, **mb_point) if base_mb is not None else None
+        points = []
+        for t_point in combos(traced):
+            hp = base_hp._replace(**t_point)
+            validate(cfg, hp)
+            points.append((t_point, hp))
+        env_ = driver.make_env(cfg)
+        plan.append((s_point, cfg, mb, points, env_, driver.build_trainer(cfg, env_, mb)))
+    out = driver.prepare_dir(out, overwrite=overwrite)
+    sweep_record: dict[str, Any] = {"args": record or {}, "groups": []}
+    index = []
+    versions = driver.versions()
+    for s_point, cfg, mb, points, env_, trainer in plan:
+        runs = []
+        for t_point, hp in points:
+            point = {**s_point, **t_point}
+            label = label_of(point)
+            for seed in range(seeds):
+                spec = driver.RunSpec(seed=seed, hp=hp, out=rundir.run_dir_of(out, label, seed))
+                spec.out.mkdir(parents=True)
+                sweep = {"label": label, "point": point}
+                rundir.write_config(spec.out, cfg, hp, seed, mb=mb, sweep=sweep, versions=versions)
+                runs.append(spec)
+        per_run = memory.bytes_per_run(cfg, env_.spec.obs_dim, env_.spec.act_dim, episode_length(cfg, env_))
+        if mb is not None:  # B, B_old, the model, R_f and the NN's data ring on top of the plain carry
+            hp0 = points[0][1]
+            per_run += memory.carry_bytes(trainer, hp0) - memory.carry_bytes(
+                driver.build_trainer(cfg, env_), hp0
+            )
+        devices = len(jax.devices())
+        available = memory.available_bytes(memory_limit_gb)
+        sizes = memory.group_sizes(len(runs), per_run, available, devices, driver.min_runs_per_device())
+        width = max(sizes)
+        start = 0
+        for size in sizes:
+            gid = f"g{len(sweep_record['groups'])}"
+            members = runs[start : start + size]
+            start += size
+            sweep_record["groups"].append(
+                {
+                    "id": gid,
+                    "static": s_point,
+                    "config": cfg.to_dict(),
+                    "width": width,
+                    "runs": [str(r.out.relative_to(out)) for r in members],
+                }
+            )
+            rundir.write_sweep(out, sweep_record)
+            summaries, _ = driver.drive(
+                cfg,
+                env_,
+                members,
+                rundir.group_dir(out, gid),
+                progress=progress,
+                pad_to=width,
+                trainer=trainer,
+            )
+            for r, s in zip(members, summaries, strict=True):
+                index.append(
+                    {
+                        "label": r.out.parent.name,
+                        "seed": r.seed,
+                        "dir": str(r.out.relative_to(out)),
+                        "summary": s,
+                    }
+                )
+            rundir.write_index(out, index)
+    return {"dir": str(out), "runs": len(index), "groups": len(sweep_record["groups"]), "index": index}
+
+
+# Resume ------------------------------------------------------------------------------------------
+
+
+def _check_total(ckpt_dir: Path, cfg: Config, total_steps: int | None) -> Config:
+    """The config to resume with: `total_steps` when it is given. Refuses (exit 2, before anything
+    is written) a total below the env steps the last checkpoint in `ckpt_dir` already holds."""
+    if total_steps is None:
+        return cfg
+    if total_steps < 1:
+        raise ConfigError(f"--total-steps={total_steps}; must be >= 1")
+    wanted = dataclasses.replace(cfg, total_steps=total_steps)
+    done = latest_env_steps(ckpt_dir)
+    reach = (
+        wanted.warmup_iterations * wanted.num_envs
+        + wanted.num_chunks * wanted.steps_per_chunk * wanted.num_envs
+    )
+    if done is not None and reach < done:
+        raise ConfigError(
+            f"--total-steps={total_steps} is fewer than the {done} env steps the checkpoint in {ckpt_dir} "
+            "holds; resume continues a run, it cannot shorten one"
+        )
+    return wanted
+
+
+def resume(root: str | Path, *, total_steps: int | None = None, progress: bool = True) -> dict[str, Any]:
+    """Continue a run or a sweep from its last checkpoint(s), optionally to a new total.
+
+    Returns {"sweep": bool, "summaries": [...] (one per run)}; a sweep's index.json is rewritten.
+    """
+    root = Path(root)
+    if rundir.is_sweep_dir(root):
+        return _resume_sweep(root, total_steps, progress)
+    if not (root / rundir.CONFIG).exists():
+        raise ConfigError(f"{root} is neither a run nor a sweep directory (no config.json / sweep.json)")
+    if not has_checkpoint(root):
+        raise ConfigError(f"{root} holds no checkpoint to resume from")
+    rec = rundir.read_config(root)
+    cfg = _check_total(root, rec.cfg, total_steps)
+    if cfg is not rec.cfg:
+        rundir.set_total_steps(root, cfg.total_steps)
+    result = driver.train_run(cfg, rec.hp, seed=rec.seed, out=root, resume=True, progress=progress, mb=rec.mb)
+    return {"sweep": False, "summaries": [result.summary]}
+
+
+def _resume_sweep(root: Path, total_steps: int | None, progress: bool) -> dict[str, Any]:
+    record = rundir.read_sweep(root)
+    planned = []
+    for group in record["groups"]:  # check every group before any resumes
+        recs = [rundir.read_config(root / rel) for rel in group["runs"]]
+        gdir = rundir.group_dir(root, group["id"])
+        if not has_checkpoint(gdir):
+            raise ConfigError(f"{gdir} holds no checkpoint to resume from")
+        cfg = _check_total(gdir, recs[0].cfg, total_steps)
+        validate(cfg, recs[0].hp)
+        planned.append((group, recs, cfg))
+    index = {entry["dir"]: entry for entry in rundir.read_index(root)}
+    summaries = []
+    for group, recs, cfg in planned:
+        if cfg.total_steps != recs[0].cfg.total_steps:
+            for rel in group["runs"]:
+                rundir.set_total_steps(root / rel, cfg.total_steps)
+        runs = [driver.RunSpec(r.seed, r.hp, root / rel) for r, rel in zip(recs, group["runs"], strict=True)]
+        env = driver.make_env(cfg)
+        group_summaries, _ = driver.drive(
+            cfg,
+            env,
+            runs,
+            rundir.group_dir(root, group["id"]),
+            resume=True,
+            progress=progress,
+            pad_to=group["width"],
+            trainer=driver.build_trainer(cfg, env, recs[0].mb),
+        )
+        for rel, r, s in zip(group["runs"], recs, group_summaries, strict=True):
+            label = (r.sweep or {}).get("label", Path(rel).parent.name)
+            index[rel] = {"label": label, "seed": r.seed, "dir": rel, "summary": s}
+        summaries += group_summaries
+        rundir.write_index(root, list(index.values()))
+    return {"sweep": True, "summaries": summaries}

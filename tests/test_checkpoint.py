@@ -1,0 +1,99 @@
+"""Checkpoints written before the loop had plug-ins (carry format 1: `TrainState` without `ext`, and
+model-based NAF's `MBTrainState` with its state in `mb`) restore leaf for leaf, evaluate and resume.
+
+tests/data/legacy_v1 holds two run directories written by the code before that change (commit
+e278f23, CPU): a DDPG run on the probe task "obs" (768 env steps) and a model-based NAF run with
+iLQG exploration on the linear test task (480 env steps).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+from probes import Probe
+from test_imagination import linear_env
+
+import ddpg_jax.host.driver
+from ddpg_jax import cli
+from ddpg_jax.host import evaluate, rundir
+from ddpg_jax.host.checkpoint import Checkpointer
+
+LEGACY = Path(__file__).with_name("data") / "legacy_v1"
+ENVS = {"plain": lambda: Probe("obs"), "mb": lambda: linear_env(10)}
+
+
+@pytest.fixture(params=sorted(ENVS))
+def legacy(request, tmp_path, monkeypatch):
+    env = ENVS[request.param]()
+    monkeypatch.setattr(ddpg_jax.host.driver, "make_env", lambda cfg: env)
+    run = tmp_path / request.param
+    shutil.copytree(LEGACY / request.param, run)
+    return request.param, run
+
+
+def names(path) -> tuple[str, ...]:
+    """A pytree key path as plain names, whatever the container (attribute, dict key, index)."""
+    return tuple(str(getattr(k, "name", getattr(k, "key", getattr(k, "idx", k)))) for k in path)
+
+
+def raw_leaves(run: Path) -> dict[tuple[str, ...], np.ndarray]:
+    """The stored carry as orbax has it on disk, restored without a target: {names: array}."""
+    step = max(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
+    with ocp.CheckpointManager(run / "checkpoints") as manager:
+        tree = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
+    return {names(p): np.asarray(data(v)) for p, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+def data(x):
+    return jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+
+
+def test_format_1_carry_restores_leaf_for_leaf(legacy):
+    name, run = legacy
+    rec = rundir.read_config(run)
+    assert (rec.mb is not None) == (name == "mb")
+    if name == "mb":  # format 1 kept the NN model's step size among the static options
+        assert rec.hp.mb_nn_lr == 1e-3
+    trainer = ddpg_jax.host.driver.build_trainer(rec.cfg, ENVS[name](), rec.mb)
+    keys = jnp.stack([jax.random.key(rec.seed)] * 2)  # stored two runs wide: the CPU program's width
+    abstract = jax.eval_shape(jax.vmap(trainer.init), keys, ddpg_jax.host.driver.stack_hparams([rec.hp] * 2))
+    ckpt = Checkpointer(run)
+    state, meta = ckpt.restore(abstract)
+    ckpt.close()
+    assert "format" not in meta and meta["chunks_done"] >= 1
+    assert (state.ext is None) == (name == "plain")
+    raw = raw_leaves(run)
+    flat = jax.tree_util.tree_flatten_with_path(state)[0]
+    assert len(flat) == len(raw)
+    for path, leaf in flat:
+        key = names(path)
+        stored = raw[("mb", *key[1:]) if key[0] == "ext" else key]  # format 1 named it `mb`
+        np.testing.assert_array_equal(np.asarray(data(leaf)), stored, err_msg=str(key))
+
+
+def test_format_1_run_evaluates_and_resumes(legacy, capsys):
+    name, run = legacy
+    done = json.loads((run / "summary.json").read_text())["env_steps"]
+    assert cli.main(["eval", str(run), "--episodes", "4"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["checkpoint_step"] == done and result["episodes"] == 4
+    if name == "plain":  # probe "obs": reward = obs = ±1 on its one step, whatever the action
+        assert set(evaluate.evaluate_run(run, 6, 0)["returns"]) <= {-1.0, 1.0}
+    cfg = rundir.read_config(run).cfg
+    more = done + 2 * cfg.steps_per_chunk * cfg.num_envs
+    assert cli.main(["resume", str(run), "--total-steps", str(more), "--no-progress"]) == 0
+    capsys.readouterr()
+    assert json.loads((run / "summary.json").read_text())["env_steps"] == more
+    assert rundir.read_metrics(run)[-1]["step"] == more
+    # what it wrote now is format 2: the plug-in's state under `ext` (None for a plain run)
+    ckpt = Checkpointer(run)
+    stored = ckpt._stored_names(ckpt.latest_step())
+    ckpt.close()
+    assert "ext" in stored and "mb" not in stored
