@@ -16,15 +16,20 @@ import jax
 import tyro
 
 import envs
-from ddpg_jax.config import ConfigError, MBConfig
-from ddpg_jax.host import evaluate, planner, report, score, sweep, xla_flags
+from ddpg_jax.config import CONFIG_KEYS, HPARAM_KEYS, MB_KEYS, ConfigError, MBConfig
+from ddpg_jax.host import evaluate, planner, policy, report, score, sweep, xla_flags
 from ddpg_jax.host.driver import train_run
 from ddpg_jax.host.logger import NonFiniteError
-from ddpg_jax.host.overrides import apply_sets
+from ddpg_jax.host.overrides import TOP_LEVEL, apply_sets
 from ddpg_jax.host.presets import make_preset
 from ddpg_jax.host.rundir import write_json
 
 Repeated = Annotated[list[str], tyro.conf.UseAppendAction]
+SET_HELP = (
+    "Override a field for the run(s): --set KEY=VALUE (repeatable). Static Config keys (each change "
+    f"recompiles): {', '.join(k for k in CONFIG_KEYS if k not in TOP_LEVEL)}. Traced HParams keys: "
+    f"{', '.join(HPARAM_KEYS)}. With --model-based, MBConfig keys: {', '.join(MB_KEYS)}."
+)
 
 # Training ----------------------------------------------------------------------------------------
 
@@ -39,8 +44,9 @@ class Recipe:
     """Agent."""
     preset: Literal["paper", "fast", "td3"] = "fast"
     """Recipe: paper (Lillicrap et al. 2015 exactly), fast (tuned for GPU wall-clock), td3."""
-    set: Repeated = dataclasses.field(default_factory=list)
-    """Override a Config or HParams field: --set KEY=VALUE (repeatable; `train --help` lists them)."""
+    set: Annotated[list[str], tyro.conf.UseAppendAction, tyro.conf.arg(help=SET_HELP)] = dataclasses.field(
+        default_factory=list
+    )
     total_steps: int | None = None
     """Environment steps per run (default: the preset's)."""
     overwrite: bool = False
@@ -207,6 +213,7 @@ def cmd_plan(args: PlanArgs) -> int:
         env = envs.make(args.env)
     except ValueError as err:
         raise ConfigError(str(err)) from None
+    print(f"{env.spec.name}: compiling the iLQG planner for {args.episodes} episodes …", file=sys.stderr)
     record = planner.plan_anchors(
         env, args.episodes, jax.random.key(args.seed), random_episodes=args.random_episodes, steps=args.steps
     )
@@ -231,14 +238,17 @@ class ScoreArgs:
     dirs: tyro.conf.Positional[list[str]]
     """Run directories, or directories holding run directories at any depth (sweeps)."""
     anchors: Repeated = dataclasses.field(default_factory=list)
-    """Anchors file or directory (repeatable; default benchmarks/anchors/)."""
+    """Anchors file or directory, read after the shipped ones (ddpg_jax/host/anchors/), replacing
+    their tasks (repeatable)."""
+    allow_partial_anchors: bool = False
+    """Score runs against anchors of shorter episodes than theirs (refused by default)."""
     json: bool = False
-    """Print the per-run and per-task scores as JSON instead of the table."""
+    """Print the per-run and per-config scores as JSON instead of the table."""
 
 
 def cmd_score(args: ScoreArgs) -> int:
-    anchors = score.load_anchors(args.anchors or [score.DEFAULT_ANCHORS])
-    result = score.score_runs(score.find_runs(args.dirs), anchors)
+    anchors = score.load_anchors([score.DEFAULT_ANCHORS, *args.anchors])
+    result = score.score_runs(score.find_runs(args.dirs), anchors, allow_partial=args.allow_partial_anchors)
     print(json.dumps(result, indent=2, sort_keys=True) if args.json else score.format_table(result))
     return 0
 
@@ -276,6 +286,26 @@ def cmd_report(args: ReportArgs) -> int:
     return 0
 
 
+@dataclasses.dataclass
+class ExportArgs:
+    """Write a run's policy as a self-contained directory: policy.json, policy.npz, policy.jax."""
+
+    dir: tyro.conf.Positional[str]
+    """Run directory (of `train`, or one run of a sweep)."""
+    out: str = "policy"
+    """Directory to write the policy files into."""
+
+
+def cmd_export(args: ExportArgs) -> int:
+    info = policy.export_policy(args.dir, args.out)
+    print(
+        f"{info['algo']} policy of {info['env']} (checkpoint at env step {info['checkpoint_step']}, obs "
+        f"{info['obs_dim']} -> action {info['act_dim']}) written to {args.out}: policy.json, policy.npz, "
+        f"policy.jax ({', '.join(info['platforms'])})"
+    )
+    return 0
+
+
 # Tasks --------------------------------------------------------------------------------------------
 
 
@@ -308,6 +338,7 @@ COMMANDS = {
     "plan": (PlanArgs, cmd_plan),
     "score": (ScoreArgs, cmd_score),
     "report": (ReportArgs, cmd_report),
+    "export": (ExportArgs, cmd_export),
 }
 
 
@@ -315,7 +346,9 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     xla_flags.configure()  # before JAX's first computation: CPU runs bitwise for any vmap width
     parsers = {name: cls for name, (cls, _) in COMMANDS.items()}
-    args = tyro.extras.subcommand_cli_from_dict(parsers, args=argv, prog="ddpg-jax")
+    args = tyro.extras.subcommand_cli_from_dict(
+        parsers, args=argv, prog="ddpg-jax", config=(tyro.conf.FlagCreatePairsOff,)
+    )
     handler = next(fn for cls, fn in COMMANDS.values() if isinstance(args, cls))
     if getattr(args, "deterministic", False):
         xla_flags.add(xla_flags.GPU_DETERMINISTIC)  # before the backend starts: the run has not yet

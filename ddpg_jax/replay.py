@@ -8,8 +8,14 @@ be vmapped over seeds and be checkpointed whole. Nothing is counted on the Pytho
   time-major `[R, E, ...]` (R = capacity // num_envs rows) with one shared row index, and each
   observation is stored once: the obs slot of row t+1 is the next_obs of row t. The exact
   pre-reset observation of a time-limit truncation lives in a small side ring.
-- `make_flat_replay` — a plain ring of whole `Transition`s (obs and next_obs both stored), for
-  transitions that do not come from a contiguous env stream (NAF's imagination rollouts).
+- `make_flat_replay` — the generic device replay, for user code and for transitions that do not
+  come from a contiguous env stream (NAF's imagination rollouts, the NN model's data): a plain ring
+  of whole items (`Transition`s by default, obs and next_obs both stored; any pytree via `item`),
+  added in batches of any size:
+
+      buffer = make_flat_replay(100_000, 256, obs_dim=O, act_dim=A)
+      state = buffer.add(buffer.init(), Transition(obs, action, reward, discount, next_obs))  # [N, ...]
+      batch = buffer.sample(state, key)                                                     # [256, ...]
 
 Both sample uniformly with replacement in O(batch) work. Sampling an empty buffer returns finite
 garbage (the initial zeros); the caller waits until `size(state) > 0` (learning starts).
@@ -311,7 +317,7 @@ def make_flat_replay(
     obs_dim: int | None = None,
     act_dim: int | None = None,
 ) -> FlatReplay:
-    """A plain ring of C = capacity whole Transitions.
+    """The generic device replay: a plain ring of C = capacity whole Transitions (or `item`s).
 
     `add` writes a batch `[N]` at slots `(insert + n) mod C`, n < N, so a batch may straddle the
     end; `sample` draws uniformly from the `min(items added, C)` filled slots.

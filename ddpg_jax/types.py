@@ -47,6 +47,8 @@ class Agent(NamedTuple):
         explore: `(S, obs [E, O], eps [E, A]) -> action [E, A]`, the behaviour policy given noise.
         value: `(S, obs [..., O]) -> [...]`, the agent's estimate of max_a Q(s, a).
         update: `(S, Transition [B], hp) -> (S, Metrics)`, one gradient step; hp traced.
+        actor: `(S) -> (networks.Actor, variables)`, the deterministic policy as an actor network:
+            `policy(S, obs) == actor.apply(variables, obs)` (what `load_policy` and `export` keep).
 
     All but `configure` are jittable and vmappable; `hp` is a `config.HParams`.
     """
@@ -58,3 +60,4 @@ class Agent(NamedTuple):
     explore: Callable[[Any, jax.Array, jax.Array], jax.Array]
     value: Callable[[Any, jax.Array], jax.Array]
     update: Callable[[Any, Transition, Any], tuple[Any, Metrics]]
+    actor: Callable[[Any], tuple[Any, Any]]

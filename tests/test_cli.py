@@ -60,3 +60,40 @@ def test_existing_run_is_not_overwritten(capsys, tmp_path):
     assert code == 2
     assert "--overwrite" in err
     assert (out / "config.json").read_text() == "{}"
+
+
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        (["--set", "algo=td3"], "--set algo=td3: choose the algo with --algo, not --set"),
+        (["--set", "env=cheetah_run"], "--set env=cheetah_run: choose the env with --env, not --set"),
+        (["--set", "preset=paper"], "choose the preset with --preset"),
+        (["--set", "norm=layr"], "norm='layr'; choose one of batch, layer, none"),
+        (["--set", "noise=pink"], "noise='pink'; choose one of ou, gaussian, none"),
+        (["--set", "imagination_steps=3"], "a model-based option; it needs --model-based"),
+        (["--model-based", "--set", "model=mlp"], "model='mlp'; choose one of tvlg, nn"),
+    ],
+)
+def test_top_level_choices_and_enums_are_refused(extra, needle, capsys, tmp_path):
+    code, err = run_cli(["train", "--env", "pendulum_swingup", "--out", str(tmp_path / "r"), *extra], capsys)
+    assert code == 2 and len(err.splitlines()) == 1 and needle in err, err
+    assert not (tmp_path / "r").exists()
+
+
+def test_choice_fields_are_checked_when_built():
+    from ddpg_jax.config import Config, ConfigError, MBConfig
+
+    with pytest.raises(ConfigError, match="norm='layr'; choose one of batch, layer, none"):
+        Config(norm="layr")
+    with pytest.raises(ConfigError, match="ilqg_cost='quad'"):
+        MBConfig(ilqg_cost="quad")
+    Config(preset="mine")  # recorded, not interpreted: a user's own recipe name is fine
+
+
+def test_help_lists_the_set_keys_and_one_flag_per_switch(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["train", "--help"])
+    out = capsys.readouterr().out
+    assert "--no-progress" in out and "--no-no-progress" not in out
+    for key in ("replay_capacity", "critic_lr", "mb_nn_lr", "imagination_steps"):
+        assert key in out

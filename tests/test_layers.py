@@ -66,7 +66,7 @@ ALLOWED = {
     "model_based": {"core", "agents", "control", "model_based"},
     "host": {"core", "agents", "control", "model_based", "host"},
     "cli": {"core", "agents", "control", "model_based", "host"},
-    "facade": {"agents", "control", "facade"},
+    "facade": {"core", "agents", "control", "model_based", "host", "facade"},
 }
 
 
@@ -94,9 +94,9 @@ def test_imports_respect_the_layers(module):
     assert not bad, f"{module} ({layer(module)}) imports {sorted(bad)}"
 
 
-def test_only_the_host_and_the_cli_import_the_host():
+def test_only_the_host_the_cli_and_the_facade_import_the_host():
     importers = {m for m, deps in GRAPH.items() if any(layer(d) == "host" for d in deps)}
-    assert {layer(m) for m in importers} <= {"host", "cli"}, sorted(importers)
+    assert {layer(m) for m in importers} <= {"host", "cli", "facade"}, sorted(importers)
 
 
 def test_no_function_local_imports_of_the_package():

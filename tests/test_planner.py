@@ -8,7 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from ddpg_jax.config import Config, HParams
+from ddpg_jax.config import Config, ConfigError, HParams
 from ddpg_jax.control import costs
 from ddpg_jax.host import planner, rundir, score
 from ddpg_jax.host.rundir import write_json
@@ -53,9 +53,9 @@ def test_batched_episodes_equal_solo(pendulum, batched):
 # Scores: arithmetic on fabricated files
 
 
-def _run(path, env, final, best, seed):
+def _run(path, env, final, best, seed, **config):
     path.mkdir(parents=True)
-    rundir.write_config(path, Config(env=env), HParams(), seed)
+    rundir.write_config(path, Config(env=env, **config), HParams(), seed)
     write_json(
         path / "summary.json",
         {"env": env, "final_eval_return": final, "best_eval_return": best, "seed": seed},
@@ -79,12 +79,62 @@ def test_score_arithmetic_by_hand(tmp_path):
     _run(tmp_path / "sweep" / "b" / "s0", "pendulum_swingup", 110.0, 110.0, 0)  # 0.5
     result = score.score_runs(score.find_runs([tmp_path / "sweep"]), score.load_anchors([tmp_path / "anc"]))
     assert [r["final_score"] for r in result["runs"]] == [0.5, 0.25, 0.5]
-    c = result["tasks"]["cartpole_swingup"]
-    assert c["seeds"] == 2
+    c, p = result["groups"]
+    assert (c["env"], c["config"], c["seeds"]) == ("cartpole_swingup", "ddpg/fast", 2)
     assert c["final_score_avg"] == pytest.approx(0.375) and c["final_score_best"] == pytest.approx(0.5)
     assert c["best_score_avg"] == pytest.approx(0.875) and c["best_score_best"] == pytest.approx(1.0)
-    assert result["tasks"]["pendulum_swingup"]["final_score_avg"] == pytest.approx(0.5)
+    assert p["final_score_avg"] == pytest.approx(0.5)
     assert score.normalise(50.0, 10.0, 90.0) == 0.5
+
+
+def test_score_keeps_configs_apart(tmp_path):
+    """Two τ values of a sweep and a separate solo run: three rows with their own seed counts."""
+    _anchors(tmp_path / "anc", "cartpole_swingup", 90.0, 10.0)
+    for seed in range(3):
+        _run(tmp_path / "sw" / "tau=0.01" / f"seed_{seed}", "cartpole_swingup", 50.0, 50.0, seed)
+        _run(
+            tmp_path / "sw" / "tau=0.1" / f"seed_{seed}",
+            "cartpole_swingup",
+            30.0,
+            30.0,
+            seed,
+            eval_every=5000,
+        )
+    _run(tmp_path / "solo", "cartpole_swingup", 90.0, 90.0, 0, total_steps=50_000)
+    result = score.score_runs(
+        score.find_runs([tmp_path / "sw", tmp_path / "solo"]), score.load_anchors([tmp_path / "anc"])
+    )
+    rows = {(g["config"], g["seeds"], g["final_score_avg"]) for g in result["groups"]}
+    assert len(result["groups"]) == 3 and {n for _, n, _ in rows} == {3, 1}
+    assert sorted(v for *_, v in rows) == pytest.approx([0.25, 0.5, 1.0])
+
+
+def test_partial_episode_anchors_are_refused_unless_asked(tmp_path):
+    path = tmp_path / "anc"
+    path.mkdir()
+    rec = {
+        "planner": {"mean": 90.0},
+        "random": {"mean": 10.0},
+        "episode_steps": 100,
+        "full_episode": False,
+    }
+    write_json(path / "a.json", {"format": planner.ANCHORS_FORMAT, "tasks": {"cartpole_swingup": rec}})
+    _run(tmp_path / "full", "cartpole_swingup", 50.0, 50.0, 0)  # the task's own 1000-step episodes
+    _run(tmp_path / "short", "cartpole_swingup", 50.0, 50.0, 0, episode_length=100)
+    anchors = score.load_anchors([path])
+    with pytest.raises(ConfigError, match="come from 100-step episodes, the run .* from full-step ones"):
+        score.score_runs([tmp_path / "full"], anchors)
+    assert score.score_runs([tmp_path / "full"], anchors, allow_partial=True)["groups"][0]["seeds"] == 1
+    assert score.score_runs([tmp_path / "short"], anchors)["groups"][0]["final_score_avg"] == 0.5
+
+
+def test_shipped_anchors_are_found_from_any_directory(tmp_path, monkeypatch, capsys):
+    ilqg = score.load_anchors([score.DEFAULT_ANCHORS])["pendulum_swingup"]["planner"]["mean"]
+    _run(tmp_path / "runs" / "s0", "pendulum_swingup", ilqg, ilqg, 0)
+    monkeypatch.chdir(tmp_path)
+    code, out, err = _cli(["score", "runs"], capsys)
+    assert code == 0, err
+    assert "pendulum_swingup" in out and " 1.000 " in out  # the shipped anchor's own mean scores 1
 
 
 def _cli(argv, capsys):
@@ -106,7 +156,7 @@ def test_score_cli_table_and_json(tmp_path, capsys):
     code, out, _ = _cli(
         ["score", str(tmp_path / "runs"), "--anchors", str(tmp_path / "anc"), "--json"], capsys
     )
-    assert code == 0 and json.loads(out)["tasks"]["cartpole_swingup"]["final_score_avg"] == 0.5
+    assert code == 0 and json.loads(out)["groups"][0]["final_score_avg"] == 0.5
 
 
 def test_missing_anchors_exit_2_one_line(tmp_path, capsys):
@@ -115,7 +165,7 @@ def test_missing_anchors_exit_2_one_line(tmp_path, capsys):
     code, _, err = _cli(["score", str(tmp_path / "runs"), "--anchors", str(tmp_path / "anc")], capsys)
     assert code == 2
     assert len(err.splitlines()) == 1, err
-    assert "walker_walk" in err and "ddpg-jax plan --env walker_walk" in err
+    assert "walker_walk" in err and "ddpg-jax plan --env walker_walk" in err and "--anchors" in err
 
 
 def test_plan_cli_writes_anchors(tmp_path, capsys):

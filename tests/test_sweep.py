@@ -275,18 +275,41 @@ def test_eval_restores_the_checkpoint_and_reports_returns(tmp_path, capsys, monk
 
     monkeypatch.setattr(ddpg_jax.host.driver, "make_env", lambda cfg: Probe("obs"))
     out = tmp_path / "run"
-    assert (
-        cli.main(
-            ["train", "--env", "probe", "--out", str(out), "--no-progress", *SETS, "--set", "total_steps=768"]
-        )
-        == 0
-    )
-    capsys.readouterr()
+    argv = ["train", "--env", "probe", "--out", str(out), "--no-progress", *SETS, "--set", "total_steps=700"]
+    assert cli.main(argv) == 0
+    err = capsys.readouterr().err
+    # what compiles is said before it does, and how long it took, with the persistent cache's part
+    assert "probe: compiling init, warm-up, chunk and evaluation for 1 run(s)" in err
+    assert "probe: compiled in " in err and "persistent cache" in err
+    # 700 env steps run as whole chunks after the warm-up: 256 + 2 × 256 = 768, and it is said
+    assert "note: total_steps=700 runs as 768 env steps: 256 of warm-up, then 2 whole chunks of 256" in err
     assert cli.main(["eval", str(out), "--episodes", "8"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     # Probe "obs": reward = obs = ±1 on the only step, whatever the action: returns are ±1.
     assert result["episodes"] == 8 and result["checkpoint_step"] == 768
     assert abs(result["mean"]) <= 1.0 and result["std"] > 0.5
+    # resume may continue a run, never shorten it: a one-line refusal, and the record unchanged
+    record = (out / "config.json").read_text(), (out / "summary.json").read_text()
+    assert cli.main(["resume", str(out), "--total-steps", "500"]) == 2
+    assert "fewer than the 768 env steps the checkpoint" in capsys.readouterr().err
+    assert ((out / "config.json").read_text(), (out / "summary.json").read_text()) == record
+
+
+def test_a_sweep_run_evaluates_and_resume_updates_the_index(tmp_path, capsys, monkeypatch):
+    import ddpg_jax.host.driver
+
+    monkeypatch.setattr(ddpg_jax.host.driver, "make_env", lambda cfg: Probe("obs"))
+    root = tmp_path / "s"
+    argv = ["sweep", "--env", "probe", "--seeds", "2", "--no-progress", *SETS, "--set", "total_steps=512"]
+    assert cli.main([*argv, "--grid", "tau=0.01,0.1", "--out", str(root)]) == 0
+    run = root / "runs" / "tau=0.1" / "seed_1"  # its carry is in the group's, third on the run axis
+    assert cli.main(["eval", str(run), "--episodes", "4"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["checkpoint_step"] == 512 and result["episodes"] == 4 and abs(result["mean"]) <= 1.0
+    assert cli.main(["resume", str(root), "--total-steps", "1024", "--no-progress"]) == 0
+    index = json.loads((root / "index.json").read_text())
+    assert len(index) == 4 and {e["summary"]["env_steps"] for e in index} == {1024}
+    assert {e["dir"] for e in index} == {f"runs/tau={t}/seed_{s}" for t in ("0.01", "0.1") for s in (0, 1)}
 
 
 def test_restore_runs_reads_the_stored_width_first(tmp_path):

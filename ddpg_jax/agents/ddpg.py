@@ -263,6 +263,11 @@ def update(state: AgentState, batch: Transition, hp: HParams) -> tuple[AgentStat
     return state, metrics
 
 
+def actor(state: AgentState) -> tuple[Actor, Variables]:
+    """The policy as an `Actor` network and its variables: μ(s) = tanh(mlp(s))."""
+    return state.static.actor, state.actor
+
+
 AGENT = Agent(
     name="ddpg",
     configure=DDPGConfig.of,
@@ -271,5 +276,6 @@ AGENT = Agent(
     explore=explore,
     value=value,
     update=update,
+    actor=actor,
 )
 """DDPG — and TD3 when the `DDPGConfig` switches twin critics, smoothing and the delay on."""

@@ -42,7 +42,7 @@ from jax.scipy.linalg import solve_triangular
 
 from ddpg_jax import optim
 from ddpg_jax.config import HParams
-from ddpg_jax.networks import MLP, apply_train
+from ddpg_jax.networks import MLP, Actor, apply_train
 from ddpg_jax.optim import l2_penalty, soft_update
 from ddpg_jax.types import Agent, Metrics, Transition
 
@@ -358,7 +358,22 @@ Alg. 1's loss has no weight decay, so DDPG's critic L2 (1e-2) is switched off. E
 (γ, τ, minibatch 64, replay, batch norm, OU) is the DDPG paper's, as the NAF paper compares on
 the same settings."""
 
+
+def actor(state: AgentState) -> tuple[Actor, Variables]:
+    """The policy μ(x) as an `Actor` network (the μ tower is one: tanh(mlp(x))) and its variables."""
+    config = state.static.config
+    variables = {kind: tree["mu"] for kind, tree in state.net.items()}  # params, [batch_stats]
+    return Actor(state.static.act_dim, config.hidden, config.norm), variables
+
+
 AGENT = Agent(
-    name="naf", configure=NAFConfig.of, init=init, policy=policy, explore=explore, value=value, update=update
+    name="naf",
+    configure=NAFConfig.of,
+    init=init,
+    policy=policy,
+    explore=explore,
+    value=value,
+    update=update,
+    actor=actor,
 )
 """NAF (Gu et al. 2016, Alg. 1)."""

@@ -22,6 +22,8 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
+from ddpg_jax.config import ConfigError
+from ddpg_jax.host import rundir
 from ddpg_jax.host.rundir import CHECKPOINTS
 
 CARRY_FORMAT = 2
@@ -73,6 +75,20 @@ class Checkpointer:
         )
         return rebuild(out["state"]), dict(out["meta"])
 
+    def restore_field(self, name: str, abstract: Any, step: int | None = None) -> Any:
+        """Only the carry's top-level field `name` (e.g. "agent"), onto `abstract`'s structure and this
+        process's first device; the rest of the carry (the replay, the envs) is not read."""
+        step = self.manager.latest_step() if step is None else step
+        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        target = {
+            name: jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), abstract)
+        }
+        restore_args = jax.tree.map(
+            lambda x: ocp.ArrayRestoreArgs(sharding=device, global_shape=x.shape, dtype=x.dtype), target
+        )
+        args = ocp.args.PyTreeRestore(item=target, restore_args=restore_args, partial_restore=True)
+        return self.manager.restore(step, args=ocp.args.Composite(state=args))["state"][name]
+
     def _metadata(self, step: int):
         try:
             return ocp.StandardCheckpointHandler().metadata(self.directory / str(step) / "state")
@@ -122,6 +138,25 @@ class Checkpointer:
     def close(self) -> None:
         self.manager.wait_until_finished()
         self.manager.close()
+
+
+def locate(run_dir: Path) -> tuple[Path, list[rundir.RunRecord], int]:
+    """Where a run's carry is checkpointed: (that directory, the records of every run on the carry's
+    run axis, the run's index on it). A run of `ddpg-jax train` is alone on its axis; a run of a sweep
+    (`SWEEP/runs/<label>/seed_<k>`) lives in its group's carry (`SWEEP/groups/<g>`)."""
+    run_dir = Path(run_dir)
+    if not (run_dir / rundir.CONFIG).exists():
+        raise ConfigError(f"{run_dir} holds no run (config.json)")
+    if has_checkpoint(run_dir):
+        return run_dir, [rundir.read_config(run_dir)], 0
+    found = rundir.sweep_of(run_dir)
+    if found is not None:
+        sweep_dir, group = found
+        gdir = rundir.group_dir(sweep_dir, group["id"])
+        if has_checkpoint(gdir):
+            index = group["runs"].index(str(run_dir.resolve().relative_to(sweep_dir)))
+            return gdir, [rundir.read_config(sweep_dir / r) for r in group["runs"]], index
+    raise ConfigError(f"{run_dir} holds no run with a checkpoint (its own, or its sweep group's)")
 
 
 def has_checkpoint(run_dir: str | Path) -> bool:

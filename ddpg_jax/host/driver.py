@@ -19,6 +19,7 @@ import functools
 import os
 import platform
 import shutil
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -129,13 +130,24 @@ def train_run(
     env = make_env(cfg)
     trainer = build_trainer(cfg, env, mb)
     spec = RunSpec(seed=seed, hp=hp, out=out)
+    if total_env_steps(cfg) != cfg.total_steps and not resume:
+        say(
+            f"note: total_steps={cfg.total_steps} runs as {total_env_steps(cfg)} env steps: "
+            f"{cfg.warmup_iterations * cfg.num_envs} of warm-up, then {cfg.num_chunks} whole chunks of "
+            f"{cfg.steps_per_chunk * cfg.num_envs} (eval_every rounded to num_envs={cfg.num_envs})"
+        )
     if not resume:
         prepare_dir(out, overwrite=overwrite)
-        rundir.write_config(out, cfg, hp, seed, mb=mb, versions=versions())
+        rundir.write_config(out, cfg, hp, seed, mb=mb, versions=versions(), spec=env.spec)
     summaries, state = drive(
         cfg, env, [spec], out, resume=resume, progress=progress, plots=plots, trainer=trainer
     )
     return RunResult(summary=summaries[0], state=state)
+
+
+def total_env_steps(cfg: Config) -> int:
+    """Env steps a run of `cfg` takes: its warm-up, then whole chunks (`cfg.total_steps` rounded up)."""
+    return cfg.warmup_iterations * cfg.num_envs + cfg.num_chunks * cfg.steps_per_chunk * cfg.num_envs
 
 
 def stack_hparams(hps: list[HParams]) -> HParams:
@@ -191,6 +203,31 @@ def compile_all(lowered: list[Any]) -> list[Any]:
         return list(pool.map(lambda low: low.compile(), lowered))
 
 
+def say(line: str) -> None:
+    """One status line on stderr (the progress bar's stream), so a long compile is never silent."""
+    print(line, file=sys.stderr, flush=True)
+
+
+class CacheEvents:
+    """Counts JAX's persistent compilation cache hits and misses from now until `close()`."""
+
+    HIT, MISS = "/jax/compilation_cache/cache_hits", "/jax/compilation_cache/cache_misses"
+
+    def __init__(self):
+        self.counts = {self.HIT: 0, self.MISS: 0}
+        jax.monitoring.register_event_listener(self._listen)
+
+    def _listen(self, event: str, **_: Any) -> None:
+        if event in self.counts:
+            self.counts[event] += 1
+
+    def close(self) -> str:
+        """Stop counting; "N loaded, M compiled" (programs quicker to compile than
+        `jax_persistent_cache_min_compile_time_secs` are neither)."""
+        jax.monitoring.unregister_event_listener(self._listen)
+        return f"{self.counts[self.HIT]} loaded, {self.counts[self.MISS]} compiled"
+
+
 def drive(
     cfg: Config,
     env: Any,
@@ -225,6 +262,11 @@ def drive(
     keys, hps = place(keys), place(hps)
     jit = functools.partial(jax.jit, out_shardings=sharding) if sharding is not None else jax.jit
     t0 = time.perf_counter()
+    say(
+        f"{cfg.env}: compiling init, warm-up, chunk and evaluation for {num} run(s) × {cfg.num_envs} "
+        f"env(s) on {jax.devices()[0].device_kind} ({width} in the program) …"
+    )
+    cache = CacheEvents()
     v_init = jax.vmap(trainer.init)
     abstract = jax.eval_shape(v_init, keys, hps)
     lowered = [
@@ -235,8 +277,13 @@ def drive(
         jit(jax.vmap(trainer.chunk, axis_name=RUN_AXIS), donate_argnums=0).lower(abstract, hps),
         jit(jax.vmap(trainer.evaluate)).lower(abstract, hps),
     ]
+    trace_s = time.perf_counter() - t0
     init, warmup, chunk, evaluate = compile_all(lowered)
     compile_s = time.perf_counter() - t0
+    say(
+        f"{cfg.env}: compiled in {compile_s:.1f} s (tracing and lowering {trace_s:.1f} s; XLA's "
+        f"persistent cache at {cache_dir}: {cache.close()})"
+    )
 
     ckpt = Checkpointer(state_dir, keep=cfg.keep_checkpoints)
     loggers = [Logger(r.out) for r in runs]
@@ -258,8 +305,14 @@ def drive(
         start_chunk = int(meta["chunks_done"])
         histories = meta["histories"]
         done_steps = warmup_steps + start_chunk * env_steps_per_chunk
-        for r in runs:
+        for r, logger in zip(runs, loggers, strict=True):
             rundir.truncate_metrics(r.out, done_steps)
+            carried = [
+                x["charts/episodic_return"]
+                for x in rundir.read_metrics(r.out)
+                if "charts/episodic_return" in x
+            ]
+            logger.last_return = carried[-1] if carried else None
     else:
         state = warmup(init(keys, hps), hps)
         # A first checkpoint before any update: a run never ends without one to fall back to.
@@ -285,7 +338,8 @@ def drive(
                         f"non-finite value in {bad} at env step {env_steps}{where}; "
                         f"last good checkpoint kept in {ckpt.directory}"
                     )
-                logger.write(log_line(m, env_steps, env_steps_per_chunk / dt, time.perf_counter() - t0))
+                wall = time.perf_counter() - t0
+                logger.write(log_line(m, env_steps, env_steps_per_chunk / dt, wall, logger.last_return))
                 histories[i].append(
                     {
                         "step": env_steps,
@@ -319,7 +373,7 @@ def drive(
             "seed": run.seed,
             "final_eval_return": history[-1]["return"] if history else float("nan"),
             "best_eval_return": max((h["return"] for h in history), default=float("nan")),
-            "env_steps": warmup_steps + cfg.num_chunks * env_steps_per_chunk,
+            "env_steps": total_env_steps(cfg),
             "train_seconds": train_s,
             "compile_seconds": compile_s,
             "runs_in_program": num,

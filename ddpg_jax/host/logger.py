@@ -37,13 +37,23 @@ def first_non_finite(metrics: dict[str, Any]) -> str | None:
     return None
 
 
-def log_line(metrics: dict[str, Any], env_steps: int, sps: float, wall: float) -> dict[str, Any]:
+def log_line(
+    metrics: dict[str, Any], env_steps: int, sps: float, wall: float, last_return: float | None = None
+) -> dict[str, Any]:
     """The metrics.jsonl object of one chunk, CleanRL-style keys (and model-based NAF's `mb/` counters);
-    `wall` counts compile time too."""
+    `wall` counts compile time too.
+
+    `charts/episodic_return` is the mean return of the training episodes that ended in this chunk,
+    or, when none did (long episodes, all envs in step: they end together once in many chunks), of
+    those that ended last (`last_return`, the previous line's); `charts/episodes` says how many
+    ended in this chunk (0: the value is carried)."""
     line: dict[str, Any] = {"step": env_steps, "charts/SPS": sps, "charts/wall_seconds": wall}
     episodes = metrics.get("charts/episodes", 0.0)
+    line["charts/episodes"] = episodes
     if episodes > 0:
         line["charts/episodic_return"] = metrics["charts/episodic_return_sum"] / episodes
+    elif last_return is not None:
+        line["charts/episodic_return"] = last_return
     for k, v in metrics.items():
         if k.startswith(("losses/", "eval/", "mb/")) and k != "losses/actor_updated":
             line[k] = v
@@ -54,6 +64,7 @@ class Logger:
     """metrics.jsonl (append, flushed every line) and TensorBoard scalars of one run directory."""
 
     def __init__(self, run_dir: Path, *, tensorboard: bool = True):
+        self.last_return: float | None = None  # the last training-episode return written
         self.file = open(Path(run_dir) / METRICS, "a")  # noqa: SIM115 - closed in close()
         self.writer = None
         if tensorboard:
@@ -62,6 +73,7 @@ class Logger:
             self.writer = SummaryWriter(str(Path(run_dir) / TENSORBOARD))
 
     def write(self, line: dict[str, Any]) -> None:
+        self.last_return = line.get("charts/episodic_return", self.last_return)
         self.file.write(json.dumps(line) + "\n")
         self.file.flush()
         if self.writer is not None:

@@ -21,6 +21,7 @@ def plot_run(run_dir: str | Path, history: list[dict[str, Any]], title: str = ""
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import EngFormatter
 
     out = Path(run_dir) / "plots"
     out.mkdir(parents=True, exist_ok=True)
@@ -29,6 +30,7 @@ def plot_run(run_dir: str | Path, history: list[dict[str, Any]], title: str = ""
 
     fig, ax = plt.subplots(figsize=(5, 3.5), dpi=120)
     ax.plot(steps, returns, marker="o", ms=3)
+    ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 20k, 1.5M: labels that do not run together
     ax.set_xlabel("environment steps")
     ax.set_ylabel("evaluation return")
     ax.set_title(title)
@@ -40,14 +42,16 @@ def plot_run(run_dir: str | Path, history: list[dict[str, Any]], title: str = ""
 
     q = np.concatenate([np.asarray(h["q"], dtype=float).ravel() for h in history]) if history else np.zeros(0)
     disc = np.concatenate([np.asarray(h["disc"], dtype=float).ravel() for h in history]) if history else q
-    fig, ax = plt.subplots(figsize=(4.2, 4), dpi=120)
+    fig, ax = plt.subplots(figsize=(4.8, 4), dpi=120)
     if q.size:
         lo, hi = float(min(q.min(), disc.min())), float(max(q.max(), disc.max()))
         pad = 0.05 * (hi - lo + 1e-6)
-        ax.hexbin(
+        cells = ax.hexbin(
             disc, q, gridsize=30, cmap="viridis", mincnt=1, extent=(lo - pad, hi + pad, lo - pad, hi + pad)
         )
-        ax.plot([lo, hi], [lo, hi], "w--", lw=1)
+        fig.colorbar(cells, ax=ax, label="evaluation episodes")
+        ax.plot([lo, hi], [lo, hi], color="0.2", ls="--", lw=1, label="Q = return")
+        ax.legend(fontsize=7, loc="upper left")
     ax.set_xlabel("observed discounted return")
     ax.set_ylabel("estimated Q(s0, μ(s0))")
     ax.set_title("Q estimate vs return")

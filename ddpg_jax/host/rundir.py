@@ -3,7 +3,8 @@
 A run directory (`ddpg-jax train`, or one run of a sweep) holds
 
     config.json      everything needed to rerun: {"format", "config", "hparams", "seed", "versions",
-                     "model_based" (MBConfig fields or null), ["sweep": {"label", "point"}]}
+                     "model_based" (MBConfig fields or null), "spec" (the task's obs_dim, act_dim,
+                     episode_length, dt), ["sweep": {"label", "point"}]}
     metrics.jsonl    one object per chunk (CleanRL-style keys: step, charts/..., losses/..., eval/...)
     summary.json     final and best evaluation return, env steps, wall and compile seconds, device
     checkpoints/     orbax steps of the whole carry (`host.checkpoint`)
@@ -79,7 +80,9 @@ def write_config(
     mb: MBConfig | None = None,
     sweep: dict[str, Any] | None = None,
     versions: dict[str, str] | None = None,
+    spec: Any = None,
 ) -> None:
+    """config.json of a run; `spec` is the task's `EnvSpec` (its sizes let a policy load alone)."""
     record = {
         "format": RUN_FORMAT,
         "config": cfg.to_dict(),
@@ -88,6 +91,8 @@ def write_config(
         "versions": versions or {},
         "model_based": mb.to_dict() if mb is not None else None,
     }
+    if spec is not None:
+        record["spec"] = {k: getattr(spec, k) for k in ("obs_dim", "act_dim", "episode_length", "dt")}
     if sweep is not None:
         record["sweep"] = sweep
     write_json(Path(run_dir) / CONFIG, record)

@@ -2,10 +2,16 @@
 
     score = (R − R_random) / (R_iLQG − R_random)
 
-0 is the uniform random policy and 1 the iLQG planner on the true model (`ddpg_jax.planner`); both
-anchors come from anchors files (`ddpg-jax plan` writes them; `benchmarks/anchors/` holds the
-committed ones). Per task the table gives the average and the best over seeds, of the final and of
-the best evaluation return, like the paper's R_av / R_best columns.
+0 is the uniform random policy and 1 the iLQG planner on the true model (`host.planner`); both
+anchors come from anchors files. The package ships the measured ones (`ddpg_jax/host/anchors/`,
+found from any working directory); `--anchors PATH` adds or replaces tasks. Runs are grouped into
+configs as `ddpg-jax report` groups them (task, algorithm, preset and the values that differ), so
+two τ values or a separate solo run are never pooled into one row; per group the table gives the
+average and the best over seeds of the final and of the best evaluation return, like the paper's
+R_av / R_best columns.
+
+Anchors computed on shorter episodes than a run's (`plan --steps`, `full_episode: false`) are
+refused for that run unless asked for: a 100-step planner return says nothing of 1 000-step runs.
 
 Public: `load_anchors`, `find_runs`, `normalise`, `score_runs`, `format_table` (`ddpg-jax score`).
 """
@@ -18,25 +24,24 @@ from typing import Any
 
 from ddpg_jax.config import ConfigError
 from ddpg_jax.host import rundir
+from ddpg_jax.host.report import Run, group_runs, load_run
 
-DEFAULT_ANCHORS = "benchmarks/anchors"
+DEFAULT_ANCHORS = Path(__file__).with_name("anchors")
+"""The anchors measured for this package (`benchmarks/RESULTS.md`, "iLQG planner anchors")."""
 
 
 def load_anchors(paths: list[str | Path]) -> dict[str, dict[str, Any]]:
     """Task → anchor record from anchors files or directories of them (*.json, recursively).
 
     A file is `{"format": "ddpg-jax/anchors/1", "tasks": {task: record}}`; a record has
-    `planner.mean` and `random.mean`. Later paths override earlier ones task by task.
+    `planner.mean` and `random.mean`. Later paths override earlier ones task by task; a path that
+    does not exist is a one-line error.
     """
     anchors: dict[str, dict[str, Any]] = {}
     for p in map(Path, paths):
-        if p.is_dir():
-            files = sorted(p.rglob("*.json"))
-        elif p.is_file():
-            files = [p]
-        else:
-            continue  # a missing default directory simply holds no anchors
-        for f in files:
+        if not p.exists():
+            raise ConfigError(f"anchors path {p} does not exist")
+        for f in sorted(p.rglob("*.json")) if p.is_dir() else [p]:
             data = rundir.read_json(f)
             if not isinstance(data, dict) or not isinstance(data.get("tasks"), dict):
                 continue  # not an anchors file
@@ -69,73 +74,84 @@ def normalise(R: float, random: float, planner: float) -> float:
     return (R - random) / (planner - random)
 
 
-def _plan_hint(task: str) -> str:
-    return (
-        f"no anchors for task '{task}': run `ddpg-jax plan --env {task} --out benchmarks/anchors/{task}` "
-        "or pass --anchors PATH"
-    )
+def _check_anchor(run: Run, anchor: dict[str, Any], allow_partial: bool) -> None:
+    record = rundir.read_config_record(run.path)
+    length = record["config"].get("episode_length") or (record.get("spec") or {}).get("episode_length")
+    steps = anchor.get("episode_steps")
+    # A run at the task's own length (episode_length 0) needs full-episode anchors.
+    partial = (length and steps and steps != length) or (not length and anchor.get("full_episode") is False)
+    if partial and not allow_partial:
+        raise ConfigError(
+            f"anchors for '{run.env}' ({anchor['source']}) come from {steps}-step episodes, the run "
+            f"{run.path} from {length or 'full'}-step ones: plan full episodes, or pass "
+            "--allow-partial-anchors"
+        )
 
 
-def score_runs(runs: list[Path], anchors: dict[str, dict[str, Any]]) -> dict[str, Any]:
-    """Per-run scores and per-task aggregates (average and best over seeds)."""
-    rows = []
-    for run in runs:
-        s = rundir.read_summary(run)
-        try:
-            task = str(s["env"])
-            final, best = float(s["final_eval_return"]), float(s["best_eval_return"])
-        except (KeyError, TypeError, ValueError):
+def score_runs(
+    runs: list[Path], anchors: dict[str, dict[str, Any]], *, allow_partial: bool = False
+) -> dict[str, Any]:
+    """Per-run scores and per-config aggregates (average and best over a config's seeds)."""
+    loaded = [load_run(r) for r in runs]
+    rows, groups = [], []
+    for group in group_runs(loaded):
+        if group.env not in anchors:
             raise ConfigError(
-                f"{run / 'summary.json'} lacks env / final_eval_return / best_eval_return"
-            ) from None
-        if task not in anchors:
-            raise ConfigError(_plan_hint(task))
-        a = anchors[task]
+                f"no anchors for task '{group.env}': run `ddpg-jax plan --env {group.env} --out DIR` "
+                "and pass --anchors DIR"
+            )
+        a = anchors[group.env]
         lo, hi = float(a["random"]["mean"]), float(a["planner"]["mean"])
-        rows.append(
+        members = []
+        for run in group.runs:
+            _check_anchor(run, a, allow_partial)
+            members.append(
+                {
+                    "run": str(run.path),
+                    "env": run.env,
+                    "config": group.label,
+                    "seed": run.seed,
+                    "final_return": run.final,
+                    "best_return": run.best,
+                    "final_score": normalise(run.final, lo, hi),
+                    "best_score": normalise(run.best, lo, hi),
+                }
+            )
+        rows += members
+        mean = lambda k: sum(r[k] for r in members) / len(members)  # noqa: B023, E731
+        groups.append(
             {
-                "run": str(run),
-                "env": task,
-                "seed": s.get("seed"),
-                "final_return": final,
-                "best_return": best,
-                "final_score": normalise(final, lo, hi),
-                "best_score": normalise(best, lo, hi),
+                "env": group.env,
+                "config": group.label,
+                "seeds": len(members),
+                "random_return": lo,
+                "ilqg_return": hi,
+                "anchor_steps": a.get("episode_steps"),
+                "anchors": a["source"],
+                "final_return_avg": mean("final_return"),
+                "final_return_best": max(r["final_return"] for r in members),
+                "final_score_avg": mean("final_score"),
+                "final_score_best": max(r["final_score"] for r in members),
+                "best_score_avg": mean("best_score"),
+                "best_score_best": max(r["best_score"] for r in members),
             }
         )
-    tasks = {}
-    for task in sorted({r["env"] for r in rows}):
-        rs = [r for r in rows if r["env"] == task]
-        a = anchors[task]
-        mean = lambda k: sum(r[k] for r in rs) / len(rs)  # noqa: B023
-        tasks[task] = {
-            "seeds": len(rs),
-            "random_return": float(a["random"]["mean"]),
-            "ilqg_return": float(a["planner"]["mean"]),
-            "anchor_steps": a.get("episode_steps"),
-            "anchors": a["source"],
-            "final_return_avg": mean("final_return"),
-            "final_return_best": max(r["final_return"] for r in rs),
-            "final_score_avg": mean("final_score"),
-            "final_score_best": max(r["final_score"] for r in rs),
-            "best_score_avg": mean("best_score"),
-            "best_score_best": max(r["best_score"] for r in rs),
-        }
-    return {"runs": rows, "tasks": tasks}
+    return {"runs": rows, "groups": groups}
 
 
 def format_table(result: dict[str, Any]) -> str:
-    """The paper-style table: per task, R_av / R_best of the normalised final and best-eval scores."""
+    """The paper-style table: per config, R_av / R_best of the normalised final and best-eval scores."""
+    width = max([len(g["config"]) for g in result["groups"]] + [6])
     head = (
-        f"{'task':<22} {'seeds':>5} {'random':>9} {'iLQG':>9} {'R_av':>7} {'R_best':>7} "
-        f"{'Rmax_av':>8} {'Rmax_best':>9}"
+        f"{'task':<20} {'config':<{width}} {'seeds':>5} {'random':>8} {'iLQG':>8} {'R_av':>7} "
+        f"{'R_best':>7} {'Rmax_av':>8} {'Rmax_best':>9}"
     )
     lines = [head, "-" * len(head)]
-    for task, t in result["tasks"].items():
+    for g in result["groups"]:
         lines.append(
-            f"{task:<22} {t['seeds']:>5} {t['random_return']:>9.1f} {t['ilqg_return']:>9.1f} "
-            f"{t['final_score_avg']:>7.3f} {t['final_score_best']:>7.3f} "
-            f"{t['best_score_avg']:>8.3f} {t['best_score_best']:>9.3f}"
+            f"{g['env']:<20} {g['config']:<{width}} {g['seeds']:>5} {g['random_return']:>8.1f} "
+            f"{g['ilqg_return']:>8.1f} {g['final_score_avg']:>7.3f} {g['final_score_best']:>7.3f} "
+            f"{g['best_score_avg']:>8.3f} {g['best_score_best']:>9.3f}"
         )
     lines.append("R: final eval return, Rmax: best eval return; normalised (R - random) / (iLQG - random).")
     return "\n".join(lines)

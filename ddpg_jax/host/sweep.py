@@ -76,7 +76,9 @@ def run_sweep(
                 spec = driver.RunSpec(seed=seed, hp=hp, out=rundir.run_dir_of(out, label, seed))
                 spec.out.mkdir(parents=True)
                 sweep = {"label": label, "point": point}
-                rundir.write_config(spec.out, cfg, hp, seed, mb=mb, sweep=sweep, versions=versions)
+                rundir.write_config(
+                    spec.out, cfg, hp, seed, mb=mb, sweep=sweep, versions=versions, spec=env_.spec
+                )
                 runs.append(spec)
         per_run = memory.bytes_per_run(cfg, env_.spec.obs_dim, env_.spec.act_dim, episode_length(cfg, env_))
         if mb is not None:  # B, B_old, the model, R_f and the NN's data ring on top of the plain carry

@@ -1,8 +1,9 @@
 """The XLA flags this trainer sets before JAX starts a backend (reproducibility by construction).
 
 XLA reads `XLA_FLAGS` once, when the first backend initialises, so `configure` must run before the
-first computation (the CLI and `tests/conftest.py` call it first thing; code that imports the
-kernels can call it too, or set the flags itself).
+first computation; importing `ddpg_jax` (or jax) computes nothing, so the order is: imports, then
+`ddpg_jax.configure_xla()`, then code. The CLI and `tests/conftest.py` do so; a call after JAX has
+started a backend raises instead of silently doing nothing.
 
 * CPU, always: `--xla_cpu_use_fusion_emitters=false` and `--xla_cpu_experimental_ynn_fusion_type=`
   (empty). XLA's newer CPU fusion emitters and its YNNPACK library fusions tile a fused loop or a
@@ -12,8 +13,8 @@ kernels can call it too, or set the flags itself).
   XLA's elemental emitter gives the same bits for any run-axis width of 2 or more
   (`tests/test_sweep.py`, `tests/test_ddpg.py`). A width of 1 is compiled differently still (XLA
   simplifies the size-1 axis away, and with layer norm — the `fast` preset — or TD3's twin critics
-  the layouts and reduction orders then differ, ~1e-9 after one update); so on CPU `run.drive`
-  never compiles fewer than two runs per device (`run.program_width`). A sweep sharded over several
+  the layouts and reduction orders then differ, ~1e-9 after one update); so on CPU `driver.drive`
+  never compiles fewer than two runs per device (`driver.program_width`). A sweep sharded over several
   devices still differs from the unsharded one in the last bits (the partitioned program compiles
   differently; a known gap, tested to a tolerance). On a
   2-core CPU the `fast` training chunk ran no slower (730 vs 417 and 827 env-steps/s without and
@@ -52,8 +53,21 @@ def add(flag: str) -> None:
 
 
 def configure(*, deterministic: bool = False) -> None:
-    """Set the flags above; call before JAX's first computation (later calls change nothing)."""
-    for flag in _cpu_flags():
+    """Set the flags above; call before JAX's first computation (again later: a no-op when the flags
+    are already set, a RuntimeError when a backend started without them)."""
+    flags = [*_cpu_flags(), *([GPU_DETERMINISTIC] if deterministic else [])]
+    missing = [f for f in flags if f.split("=")[0] not in os.environ.get("XLA_FLAGS", "")]
+    if missing and _started():
+        raise RuntimeError(
+            f"JAX already started a backend without {missing}: call ddpg_jax.configure_xla() before "
+            "the first JAX computation (imports first, then configure_xla(), then code)"
+        )
+    for flag in flags:
         add(flag)
-    if deterministic:
-        add(GPU_DETERMINISTIC)
+
+
+def _started() -> bool:
+    """Whether JAX has initialised a backend (XLA_FLAGS is read then, once)."""
+    from jax._src import xla_bridge  # no public API says this; jax 0.10 and 0.11 both have it
+
+    return bool(getattr(xla_bridge, "backends_are_initialized", lambda: bool(xla_bridge._backends))())
