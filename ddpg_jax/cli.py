@@ -17,7 +17,7 @@ import tyro
 
 import envs
 from ddpg_jax.config import CONFIG_KEYS, HPARAM_KEYS, MB_KEYS, ConfigError, MBConfig
-from ddpg_jax.host import evaluate, planner, policy, report, score, sweep, xla_flags
+from ddpg_jax.host import evaluate, planner, policy, program_cache, report, score, sweep, xla_flags
 from ddpg_jax.host.driver import train_run
 from ddpg_jax.host.logger import NonFiniteError
 from ddpg_jax.host.overrides import TOP_LEVEL, apply_sets
@@ -55,6 +55,8 @@ class Recipe:
     """Hide the progress bar."""
     deterministic: bool = False
     """GPU: make XLA's reductions deterministic (--xla_gpu_deterministic_ops); slower. CPU is always."""
+    no_program_cache: bool = False
+    """Compile every program instead of loading it from the program cache ($DDPG_JAX_CACHE/programs)."""
     model_based: bool = False
     """NAF with model-based acceleration (Gu et al. 2016, Alg. 2): imagination rollouts on a fitted
     TVLG or a global NN (model=nn); its options (`config.MBConfig`: model, imagination_steps,
@@ -82,7 +84,14 @@ def cmd_train(args: Train) -> int:
         sets.append(f"num_envs={args.num_envs}")
     cfg, hp, mb = apply_sets(cfg, hp, MBConfig() if args.model_based else None, sets)
     result = train_run(
-        cfg, hp, seed=args.seed, out=args.out, overwrite=args.overwrite, progress=not args.no_progress, mb=mb
+        cfg,
+        hp,
+        seed=args.seed,
+        out=args.out,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+        mb=mb,
+        program_cache=not args.no_program_cache,
     )
     s = result.summary
     print(
@@ -124,6 +133,7 @@ def cmd_sweep(args: SweepArgs) -> int:
         overwrite=args.overwrite,
         memory_limit_gb=args.memory_limit_gb,
         progress=not args.no_progress,
+        program_cache=not args.no_program_cache,
         record=dataclasses.asdict(args),
     )
     print(f"{result['runs']} runs in {result['groups']} compiled group(s); sweep directory: {result['dir']}")
@@ -146,10 +156,17 @@ class ResumeArgs:
     """Train each run to this many env steps (default: the recorded total)."""
     no_progress: bool = False
     """Hide the progress bar."""
+    no_program_cache: bool = False
+    """Compile every program instead of loading it from the program cache."""
 
 
 def cmd_resume(args: ResumeArgs) -> int:
-    result = sweep.resume(args.dir, total_steps=args.total_steps, progress=not args.no_progress)
+    result = sweep.resume(
+        args.dir,
+        total_steps=args.total_steps,
+        progress=not args.no_progress,
+        program_cache=not args.no_program_cache,
+    )
     if result["sweep"]:
         print(f"resumed sweep {args.dir} ({len(result['summaries'])} runs)")
     else:
@@ -306,26 +323,54 @@ def cmd_export(args: ExportArgs) -> int:
     return 0
 
 
+@dataclasses.dataclass
+class CacheArgs:
+    """The program cache and XLA's compilation cache under $DDPG_JAX_CACHE (default ~/.cache/ddpg-jax)."""
+
+    action: tyro.conf.Positional[Literal["info", "clear"]]
+    """info: entries, bytes and the last runs' hits and misses; clear: remove every entry."""
+
+
+def cmd_cache(args: CacheArgs) -> int:
+    root = program_cache.cache_root()
+    if args.action == "clear":
+        removed = program_cache.clear()
+        print(f"removed {removed['files']} files ({removed['bytes'] / 2**20:.1f} MiB) under {root}")
+        return 0
+    info = program_cache.info()
+    p, x = info["programs"], info["xla"]
+    print(
+        f"{root}: {p['entries']} programs ({p['bytes'] / 2**20:.1f} MiB); "
+        f"XLA's cache: {x['entries']} files ({x['bytes'] / 2**20:.1f} MiB)"
+    )
+    for run in info["last_runs"]:
+        loaded, compiled = ", ".join(run["hits"]) or "none", ", ".join(run["misses"]) or "none"
+        print(f"  {run['run']}: loaded {loaded}; compiled {compiled}")
+    return 0
+
+
 # Tasks --------------------------------------------------------------------------------------------
 
 
 @dataclasses.dataclass
 class Envs:
-    """List the registered tasks with observation/action sizes, episode length and control dt."""
+    """List the registered tasks (names only, no model loaded); --load adds each task's
+    observation/action sizes, episode length and control dt."""
 
     load: bool = False
-    """Load every task to print its sizes (slow); by default only the names are listed."""
+    """Load every task to print its sizes (slow: it builds each MJX model)."""
 
 
 def cmd_envs(args: Envs) -> int:
     for name in envs.names():
-        if args.load or not name.startswith(("playground/", "brax/")):
-            try:
-                print(envs.make(name).describe())
-            except ValueError as err:
-                print(f"{name:28s} unavailable: {err}")
-        else:
-            print(name)
+        if not args.load:
+            alias = f"  (playground/{envs.SHORT_IDS[name]})" if name in envs.SHORT_IDS else ""
+            print(f"{name}{alias}")
+            continue
+        try:
+            print(envs.make(name).describe())
+        except ValueError as err:
+            print(f"{name:28s} unavailable: {err}")
     return 0
 
 
@@ -339,6 +384,7 @@ COMMANDS = {
     "score": (ScoreArgs, cmd_score),
     "report": (ReportArgs, cmd_report),
     "export": (ExportArgs, cmd_export),
+    "cache": (CacheArgs, cmd_cache),
 }
 
 

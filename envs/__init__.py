@@ -9,6 +9,17 @@ Importing this package loads no simulator; `names()` imports Playground and Brax
 """
 
 from envs.core import Env, EnvSpec, EnvState, Model, make_model
-from envs.registry import SHORT_IDS, make, names, register
+from envs.registry import SHORT_IDS, make, names, origin, register
 
-__all__ = ["SHORT_IDS", "Env", "EnvSpec", "EnvState", "Model", "make", "make_model", "names", "register"]
+__all__ = [
+    "SHORT_IDS",
+    "Env",
+    "EnvSpec",
+    "EnvState",
+    "Model",
+    "make",
+    "make_model",
+    "names",
+    "origin",
+    "register",
+]

@@ -81,6 +81,25 @@ def _factory(name: str) -> Factory:
     raise ValueError(f"unknown task '{name}'{hint}")
 
 
+def origin(env: Env) -> dict[str, Any] | None:
+    """What `make` built `env` from — {"name", "overrides", "x64", "episode_length"} — when its code
+    is this package's or a dependency's (built-in tasks, own tasks of `envs/`); None for an object
+    `make` did not return, or a task a user registered (`register`) from code of their own. A
+    program cache may key on the former; nothing would say what the code of the latter is."""
+    for key, cached in _cache.items():
+        if cached is env:
+            name = key[0]
+            if name in _own and not getattr(_own[name], "__module__", "").startswith("envs."):
+                return None
+            return {
+                "name": name,
+                "overrides": key[1],
+                "x64": key[2],
+                "episode_length": key[3] if len(key) > 3 else None,
+            }
+    return None
+
+
 def _freeze(value: Any) -> Any:
     if isinstance(value, list | tuple):
         return tuple(_freeze(v) for v in value)

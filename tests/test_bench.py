@@ -121,8 +121,12 @@ out.mkdir(parents=True)
 cache = Path(os.environ["DDPG_JAX_CACHE"])
 warm = any(cache.iterdir())
 (cache / f"entry_{len(list(cache.iterdir()))}").write_bytes(b"x" * 100)
+assert ("--no-program-cache" in argv) == (len(list(cache.iterdir())) == 2)  # the second run only
 compile_s = 0.2 if warm else 0.4
-(out / "metrics.jsonl").write_text(json.dumps({"step": 640, "charts/wall_seconds": compile_s + 0.1}) + "\\n")
+lines = [{"step": 640, "charts/wall_seconds": compile_s + 0.1, "eval/episodic_return": 50.0}]
+if argv[argv.index("--total-steps") + 1] != "1":  # a time-to-score run: it gets there on its second
+    lines.append({"step": 1280, "charts/wall_seconds": compile_s + 0.3, "eval/episodic_return": 150.0})
+(out / "metrics.jsonl").write_text("".join(json.dumps(x) + "\\n" for x in lines))
 summary = {"env": argv[argv.index("--env") + 1], "algo": "ddpg", "preset": "fast", "device": "cpu",
            "compile_seconds": compile_s, "train_seconds": 0.05, "env_steps": 640}
 (out / "summary.json").write_text(json.dumps(summary))
@@ -131,16 +135,18 @@ time.sleep(0.05)
 
 
 def test_compile_time_breakdown_times_every_program_of_a_run(probe_env):
-    """`--breakdown-child`'s row: tracing + lowering and compiling of each program `run.drive`
-    builds, in drive's order, and totals that are the sums of the programs' seconds."""
+    """`--breakdown-child`'s row: tracing + exporting, loading from the program cache and compiling
+    of each program `drive` builds, in its order, and totals that are the sums of the programs'."""
     row = compile_time.breakdown("pendulum_swingup", "ddpg", "fast", compile_time.TINY_SETS, 1)
     programs = row["programs"]
     assert list(programs) == ["eval_shape", "init", "warmup", "chunk", "evaluate"]
     assert programs["eval_shape"]["compile_s"] == 0.0
     for name, p in programs.items():
-        positive(p, "trace_lower_s", *(["compile_s"] if name != "eval_shape" else []))
-    positive(row, "import_s", "env_s", "trace_lower_total_s", "compile_total_s")
-    assert row["trace_lower_total_s"] == pytest.approx(sum(p["trace_lower_s"] for p in programs.values()))
+        timed = ["compile_s", "load_s", "lower_exported_s"] if name != "eval_shape" else []
+        positive(p, "trace_export_s", *timed)
+    positive(row, "import_s", "env_s", "trace_export_total_s", "load_total_s", "compile_total_s")
+    assert row["trace_export_total_s"] == pytest.approx(sum(p["trace_export_s"] for p in programs.values()))
+    assert row["load_total_s"] == pytest.approx(sum(p.get("load_s", 0) for p in programs.values()))
     assert row["compile_total_s"] == pytest.approx(sum(p["compile_s"] for p in programs.values()))
 
 
@@ -151,17 +157,27 @@ def test_compile_time_cold_then_warm_over_one_fresh_cache(tmp_path):
         return [sys.executable, "-c", FAKE_TRAIN, *argv]
 
     out = tmp_path / "compile.json"
-    assert compile_time.main(["--tiny", "--warm-runs", "2", "--json", str(out)], launcher=fake_launcher) == 0
+    argv = ["--tiny", "--warm-runs", "2", "--json", str(out), "--score", "100:5000"]
+    assert compile_time.main(argv, launcher=fake_launcher) == 0
     meta, rows = rows_of(out)
-    assert [r["run"] for r in rows] == ["cold", "warm_1", "warm_2"]
-    assert [r["compile_s"] for r in rows] == [0.4, 0.2, 0.2]  # the cache was empty only for the first
-    assert [r["cache_files"] for r in rows] == [1, 2, 3] and rows[0]["cache_bytes"] == 100
+    # then the time to score, over the warm cache and over an empty one
+    warm, cold = rows[4:]
+    assert [warm["run"], cold["run"]] == ["score_warm", "score_cold"] and warm["reached"]
+    assert (warm["compile_s"], cold["compile_s"]) == (0.2, 0.4)  # the second cache was empty
+    assert warm["env_steps_to_score"] == 1280 and warm["wall_to_score_s"] == pytest.approx(0.5)
+    assert cold["wall_to_score_s"] == pytest.approx(0.7) and cold["best_return"] == 150.0
+    rows = rows[:4]
+    # cold; warm with XLA's cache alone (--no-program-cache); warm with the program cache too
+    assert [r["run"] for r in rows] == ["cold", "warm_xla", "warm_1", "warm_2"]
+    assert [r["compile_s"] for r in rows] == [0.4, 0.2, 0.2, 0.2]  # the cache was empty only for the first
+    assert [r["cache_files"] for r in rows] == [1, 2, 3, 4] and rows[0]["cache_bytes"] == 100
     for r in rows:
         positive(r, "compile_s", "first_chunk_s", "start_to_first_chunk_s", "process_wall_s", "env_steps")
         assert r["env"] == "pendulum_swingup"  # --tiny's task
         assert r["process_wall_s"] >= r["start_to_first_chunk_s"] > 0
-        assert r["target_compile_s"] == {"cold": 30.0, "warm": 5.0}[r["run"].split("_")[0]]
-        assert r["meets_target"]
+    # targets: the warm start (process start to the first chunk) ≤ 5 s; no cold target for the pendulum
+    assert [r["target_s"] for r in rows] == [None, None, 5.0, 5.0]
+    assert rows[2]["meets_target"] and rows[1]["meets_target"] is None
     assert not Path(meta["cache_dir"]).exists()  # the temporary cache is removed
 
 

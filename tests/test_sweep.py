@@ -279,8 +279,9 @@ def test_eval_restores_the_checkpoint_and_reports_returns(tmp_path, capsys, monk
     assert cli.main(argv) == 0
     err = capsys.readouterr().err
     # what compiles is said before it does, and how long it took, with the persistent cache's part
-    assert "probe: compiling init, warm-up, chunk and evaluation for 1 run(s)" in err
-    assert "probe: compiled in " in err and "persistent cache" in err
+    assert "probe: program cache off for this run: its task is not from the registry" in err
+    assert "probe: tracing init, warmup, chunk, evaluate for 2 run(s) × 8 env(s)" in err
+    assert "probe: compiled init, warmup, chunk, evaluate in " in err and "XLA's persistent cache" in err
     # 700 env steps run as whole chunks after the warm-up: 256 + 2 × 256 = 768, and it is said
     assert "note: total_steps=700 runs as 768 env steps: 256 of warm-up, then 2 whole chunks of 256" in err
     assert cli.main(["eval", str(out), "--episodes", "8"]) == 0

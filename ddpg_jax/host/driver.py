@@ -15,11 +15,8 @@ several devices the axis is sharded over a 1-D mesh named `train.RUN_AXIS`.
 from __future__ import annotations
 
 import dataclasses
-import functools
-import os
 import platform
 import shutil
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -31,17 +28,20 @@ import numpy as np
 import envs
 from ddpg_jax import agents
 from ddpg_jax.config import Config, ConfigError, HParams, MBConfig, validate
-from ddpg_jax.host import rundir
+from ddpg_jax.host import programs, rundir
 from ddpg_jax.host.checkpoint import Checkpointer, has_checkpoint
 from ddpg_jax.host.logger import Logger, NonFiniteError, first_non_finite, log_line, progress_bar, to_host
 from ddpg_jax.host.plots import plot_run
+from ddpg_jax.host.program_cache import ProgramCache, cache_root
+from ddpg_jax.host.programs import say
 from ddpg_jax.model_based import make_plugin
 from ddpg_jax.train import RUN_AXIS, Trainer, make_train
 
 
 def enable_compilation_cache(path: str | None = None) -> str:
-    """Turn on JAX's persistent compilation cache (a second identical run starts fast)."""
-    path = path or os.environ.get("DDPG_JAX_CACHE") or str(Path.home() / ".cache" / "ddpg-jax" / "xla")
+    """Turn on JAX's persistent compilation cache in `$DDPG_JAX_CACHE/xla` (default
+    ~/.cache/ddpg-jax/xla), beside the program cache (`host.program_cache`)."""
+    path = path or str(cache_root() / "xla")
     Path(path).mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
@@ -118,17 +118,19 @@ def train_run(
     plots: bool = True,
     resume: bool = False,
     mb: MBConfig | None = None,
+    program_cache: bool = True,
 ) -> RunResult:
     """Train one run end to end and write its run directory. Raises ConfigError / NonFiniteError.
 
-    `mb` switches on NAF's model-based acceleration.
+    `mb` switches on NAF's model-based acceleration; `program_cache=False` compiles every program
+    (`host.program_cache`).
     """
     validate(cfg, hp)
     out = Path(out)
     if resume and not has_checkpoint(out):
         raise ConfigError(f"{out} holds no checkpoint to resume from")
     env = make_env(cfg)
-    trainer = build_trainer(cfg, env, mb)
+    build_trainer(cfg, env, mb)  # validates the model-based options before anything is written
     spec = RunSpec(seed=seed, hp=hp, out=out)
     if total_env_steps(cfg) != cfg.total_steps and not resume:
         say(
@@ -140,7 +142,15 @@ def train_run(
         prepare_dir(out, overwrite=overwrite)
         rundir.write_config(out, cfg, hp, seed, mb=mb, versions=versions(), spec=env.spec)
     summaries, state = drive(
-        cfg, env, [spec], out, resume=resume, progress=progress, plots=plots, trainer=trainer
+        cfg,
+        env,
+        [spec],
+        out,
+        mb=mb,
+        resume=resume,
+        progress=progress,
+        plots=plots,
+        program_cache=program_cache,
     )
     return RunResult(summary=summaries[0], state=state)
 
@@ -191,63 +201,29 @@ def run_sharding(width: int):
     return NamedSharding(Mesh(np.array(devices), (RUN_AXIS,)), PartitionSpec(RUN_AXIS))
 
 
-def compile_all(lowered: list[Any]) -> list[Any]:
-    """Compile several lowered programs at once: XLA compiles outside the GIL, so the four programs
-    of a run (init, warm-up, chunk, evaluation — each holding its own copy of the physics) build in
-    parallel threads. Compiled code does not depend on it: the same HLO gives the same executable."""
-    if len(lowered) == 1 or os.environ.get("DDPG_JAX_SERIAL_COMPILE") == "1":
-        return [low.compile() for low in lowered]
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(max_workers=len(lowered)) as pool:
-        return list(pool.map(lambda low: low.compile(), lowered))
-
-
-def say(line: str) -> None:
-    """One status line on stderr (the progress bar's stream), so a long compile is never silent."""
-    print(line, file=sys.stderr, flush=True)
-
-
-class CacheEvents:
-    """Counts JAX's persistent compilation cache hits and misses from now until `close()`."""
-
-    HIT, MISS = "/jax/compilation_cache/cache_hits", "/jax/compilation_cache/cache_misses"
-
-    def __init__(self):
-        self.counts = {self.HIT: 0, self.MISS: 0}
-        jax.monitoring.register_event_listener(self._listen)
-
-    def _listen(self, event: str, **_: Any) -> None:
-        if event in self.counts:
-            self.counts[event] += 1
-
-    def close(self) -> str:
-        """Stop counting; "N loaded, M compiled" (programs quicker to compile than
-        `jax_persistent_cache_min_compile_time_secs` are neither)."""
-        jax.monitoring.unregister_event_listener(self._listen)
-        return f"{self.counts[self.HIT]} loaded, {self.counts[self.MISS]} compiled"
-
-
 def drive(
     cfg: Config,
     env: Any,
     runs: list[RunSpec],
     state_dir: Path,
     *,
+    mb: MBConfig | None = None,
     resume: bool = False,
     progress: bool = True,
     plots: bool = True,
     pad_to: int | None = None,
     shard: bool = True,
-    trainer: Trainer | None = None,
+    program_cache: bool = True,
 ) -> tuple[list[dict[str, Any]], Any]:
-    """Run R runs of one Config as one vmapped program; checkpoints go to `state_dir/checkpoints`.
+    """Run R runs of one Config (and model-based options `mb`) as one vmapped program; checkpoints
+    go to `state_dir/checkpoints`.
 
     Each run's records go to its own directory (`RunSpec.out`). See the module docstring for the
-    run axis' width and sharding. Returns the runs' summaries and the final carry.
+    run axis' width and sharding; `host.programs` for where the programs come from. Returns the
+    runs' summaries and the final carry.
     """
     cache_dir = enable_compilation_cache()
-    trainer = trainer or build_trainer(cfg, env)
+    trainer = build_trainer(cfg, env, mb)
     num = len(runs)
     devices = len(jax.devices()) if shard else 1
     width = program_width(num, pad_to, devices)
@@ -260,30 +236,12 @@ def drive(
         return tree if sharding is None else jax.device_put(tree, sharding)
 
     keys, hps = place(keys), place(hps)
-    jit = functools.partial(jax.jit, out_shardings=sharding) if sharding is not None else jax.jit
-    t0 = time.perf_counter()
-    say(
-        f"{cfg.env}: compiling init, warm-up, chunk and evaluation for {num} run(s) × {cfg.num_envs} "
-        f"env(s) on {jax.devices()[0].device_kind} ({width} in the program) …"
-    )
-    cache = CacheEvents()
-    v_init = jax.vmap(trainer.init)
-    abstract = jax.eval_shape(v_init, keys, hps)
-    lowered = [
-        jit(v_init).lower(keys, hps),
-        # The run axis is named so that a plug-in can take a `lax.cond` branch when any run needs
-        # it (`model_based.branch`) instead of computing both branches under vmap.
-        jit(jax.vmap(trainer.warmup, axis_name=RUN_AXIS), donate_argnums=0).lower(abstract, hps),
-        jit(jax.vmap(trainer.chunk, axis_name=RUN_AXIS), donate_argnums=0).lower(abstract, hps),
-        jit(jax.vmap(trainer.evaluate)).lower(abstract, hps),
-    ]
-    trace_s = time.perf_counter() - t0
-    init, warmup, chunk, evaluate = compile_all(lowered)
-    compile_s = time.perf_counter() - t0
-    say(
-        f"{cfg.env}: compiled in {compile_s:.1f} s (tracing and lowering {trace_s:.1f} s; XLA's "
-        f"persistent cache at {cache_dir}: {cache.close()})"
-    )
+    cache = ProgramCache(enabled=program_cache)
+    built = programs.build(trainer, cfg, mb, env, keys, hps, sharding, cache)
+    cache.record(str(state_dir))
+    init, warmup, chunk, evaluate = built.init, built.warmup, built.chunk, built.evaluate
+    compile_s = built.seconds
+    t0 = time.perf_counter() - compile_s
 
     ckpt = Checkpointer(state_dir, keep=cfg.keep_checkpoints)
     loggers = [Logger(r.out) for r in runs]
@@ -293,9 +251,11 @@ def drive(
     histories: list[list[dict[str, Any]]] = [[] for _ in runs]
     if resume:
 
-        def abstract_of(w):
+        def abstract_of(w):  # the program's own carry, or (another stored width) a traced one
+            if w == width:
+                return built.abstract
             idx = np.minimum(np.arange(w), num - 1)
-            return jax.eval_shape(v_init, keys[idx], jax.tree.map(lambda x: x[idx], hps))
+            return jax.eval_shape(jax.vmap(trainer.init), keys[idx], jax.tree.map(lambda x: x[idx], hps))
 
         legacy = program_width(num, pad_to, devices, per_device=1)  # before the CPU minimum; a GPU run
         state, meta, stored = ckpt.restore_runs(abstract_of, [width, legacy, num])

@@ -37,6 +37,7 @@ def run_sweep(
     overwrite: bool = False,
     memory_limit_gb: float | None = None,
     progress: bool = True,
+    program_cache: bool = True,
     record: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Run seeds 0 … seeds-1 of every grid point; returns {dir, runs, groups, index}.
@@ -110,9 +111,10 @@ def run_sweep(
                 env_,
                 members,
                 rundir.group_dir(out, gid),
+                mb=mb,
                 progress=progress,
                 pad_to=width,
-                trainer=trainer,
+                program_cache=program_cache,
             )
             for r, s in zip(members, summaries, strict=True):
                 index.append(
@@ -151,14 +153,16 @@ def _check_total(ckpt_dir: Path, cfg: Config, total_steps: int | None) -> Config
     return wanted
 
 
-def resume(root: str | Path, *, total_steps: int | None = None, progress: bool = True) -> dict[str, Any]:
+def resume(
+    root: str | Path, *, total_steps: int | None = None, progress: bool = True, program_cache: bool = True
+) -> dict[str, Any]:
     """Continue a run or a sweep from its last checkpoint(s), optionally to a new total.
 
     Returns {"sweep": bool, "summaries": [...] (one per run)}; a sweep's index.json is rewritten.
     """
     root = Path(root)
     if rundir.is_sweep_dir(root):
-        return _resume_sweep(root, total_steps, progress)
+        return _resume_sweep(root, total_steps, progress, program_cache)
     if not (root / rundir.CONFIG).exists():
         raise ConfigError(f"{root} is neither a run nor a sweep directory (no config.json / sweep.json)")
     if not has_checkpoint(root):
@@ -167,11 +171,20 @@ def resume(root: str | Path, *, total_steps: int | None = None, progress: bool =
     cfg = _check_total(root, rec.cfg, total_steps)
     if cfg is not rec.cfg:
         rundir.set_total_steps(root, cfg.total_steps)
-    result = driver.train_run(cfg, rec.hp, seed=rec.seed, out=root, resume=True, progress=progress, mb=rec.mb)
+    result = driver.train_run(
+        cfg,
+        rec.hp,
+        seed=rec.seed,
+        out=root,
+        resume=True,
+        progress=progress,
+        mb=rec.mb,
+        program_cache=program_cache,
+    )
     return {"sweep": False, "summaries": [result.summary]}
 
 
-def _resume_sweep(root: Path, total_steps: int | None, progress: bool) -> dict[str, Any]:
+def _resume_sweep(root: Path, total_steps: int | None, progress: bool, program_cache: bool) -> dict[str, Any]:
     record = rundir.read_sweep(root)
     planned = []
     for group in record["groups"]:  # check every group before any resumes
@@ -197,8 +210,9 @@ def _resume_sweep(root: Path, total_steps: int | None, progress: bool) -> dict[s
             rundir.group_dir(root, group["id"]),
             resume=True,
             progress=progress,
+            mb=recs[0].mb,
             pad_to=group["width"],
-            trainer=driver.build_trainer(cfg, env, recs[0].mb),
+            program_cache=program_cache,
         )
         for rel, r, s in zip(group["runs"], recs, group_summaries, strict=True):
             label = (r.sweep or {}).get("label", Path(rel).parent.name)

@@ -1,9 +1,11 @@
-"""Compile time (issue #8, figure 7): cold and warm start of the default `fast` run.
+"""Compile time (issues #8 and #19): cold and warm start of the default `fast` run.
 
 Runs `ddpg-jax train` (as `python -m ddpg_jax.cli train`) in a fresh process several times over one
-persistent compilation cache that starts empty (`DDPG_JAX_CACHE` pointed at a new temporary
-directory, so the first run is really cold): run 1 is cold, the others warm. Each run is one chunk
-after the warm-up (`--total-steps 1`). Per run we report
+cache directory that starts empty (`DDPG_JAX_CACHE` pointed at a new temporary directory: XLA's
+persistent cache and the program cache inside it, so the first run is really cold): run 1 is cold;
+``warm_xla`` is warm with `--no-program-cache` (XLA's cache alone: what a warm start cost before the
+program cache); the others are warm with both. Each run is one chunk after the warm-up
+(`--total-steps 1`). Per run we report
 
 - ``compile_s``: `summary.json`'s compile_seconds (tracing + compiling or cache loading of init,
   warm-up, chunk and evaluate);
@@ -14,8 +16,9 @@ after the warm-up (`--total-steps 1`). Per run we report
 - ``process_wall_s``: the whole process, imports, checkpoints and plots included;
 - the cache's size after the run.
 
-Targets (issue): compile ≤ 30 s cold, ≤ 5 s warm. The parent never initialises JAX (the child
-gets the whole card). ``--tiny`` runs CPU sizes.
+Targets (#19): process start to the first chunk ≤ 5 s warm; compile ≤ 20 s cold on cartpole_swingup
+and ≤ 45 s on cheetah_run. The parent never initialises JAX (the child gets the whole card).
+``--tiny`` runs CPU sizes.
 """
 
 from __future__ import annotations
@@ -33,7 +36,8 @@ from pathlib import Path
 
 from experiments.bench.common import TINY_RUN, Rows
 
-TARGETS = {"cold": 30.0, "warm": 5.0}
+COLD_TARGETS = {"cartpole_swingup": 20.0, "cheetah_run": 45.0}
+WARM_TARGET = 5.0  # process start to the first chunk
 TINY_SETS = [f"{k}={v}" for k, v in TINY_RUN.items() if k != "total_steps"] + [
     "actor_hidden=32,32",
     "critic_hidden=32,32",
@@ -69,7 +73,15 @@ def train_once(
     lines = [json.loads(x) for x in metrics_path.read_text().splitlines() if x]
     files, size = dir_size(cache)
     compile_s = float(summary["compile_seconds"])
-    target = TARGETS.get(label.split("_")[0])
+    start_to_first = metrics_path.stat().st_mtime - start_epoch if len(lines) == 1 else None
+    if label == "cold":
+        target, measured = COLD_TARGETS.get(summary["env"]), compile_s
+    else:
+        target, measured = (
+            (WARM_TARGET, start_to_first)
+            if label.startswith("warm") and label != "warm_xla"
+            else (None, None)
+        )
     return {
         "figure": "compile",
         "run": label,
@@ -79,12 +91,12 @@ def train_once(
         "device": summary["device"],
         "compile_s": compile_s,
         "first_chunk_s": lines[0]["charts/wall_seconds"],
-        "start_to_first_chunk_s": metrics_path.stat().st_mtime - start_epoch if len(lines) == 1 else None,
+        "start_to_first_chunk_s": start_to_first,
         "process_wall_s": wall,
         "train_s": float(summary["train_seconds"]),
         "env_steps": summary["env_steps"],
-        "target_compile_s": target,
-        "meets_target": compile_s <= target if target is not None else None,
+        "target_s": target,
+        "meets_target": measured <= target if target is not None and measured is not None else None,
         "cache_files": files,
         "cache_bytes": size,
     }
@@ -100,10 +112,11 @@ def configure_xla() -> None:
 
 
 def breakdown(env_name: str, algo: str, preset: str, sets: list[str], total_steps: int) -> dict:
-    """In this process: seconds of tracing + lowering and of compiling (or loading from the cache)
-    each program `run.drive` builds, lowered exactly as it lowers them (one run, one device).
+    """In this process: seconds of tracing + exporting, of loading from the program cache, and of
+    compiling (or loading from XLA's cache) each program `drive` builds, built exactly as
+    `host.programs` builds them (one run, one device).
 
-    `run.drive` compiles the four programs in parallel threads; here they compile one after the
+    `drive` compiles the four programs in parallel threads; here they compile one after the
     other, so each program's seconds are its own (their sum exceeds drive's parallel wall time).
     """
     configure_xla()
@@ -112,34 +125,41 @@ def breakdown(env_name: str, algo: str, preset: str, sets: list[str], total_step
     import jax.numpy as jnp
 
     from ddpg_jax.config import validate
+    from ddpg_jax.host import programs as P
     from ddpg_jax.host.driver import build_trainer, enable_compilation_cache, make_env, stack_hparams
     from ddpg_jax.host.overrides import apply_overrides
     from ddpg_jax.host.presets import make_preset
+    from ddpg_jax.host.program_cache import ProgramCache
 
     import_s = time.perf_counter() - t
     cfg, hp = make_preset(preset, env_name, algo)
     cfg, hp = apply_overrides(cfg, hp, [*sets, f"total_steps={total_steps}"])
     validate(cfg, hp)
-    cache = enable_compilation_cache()
+    cache_dir = enable_compilation_cache()
     t = time.perf_counter()
-    trainer = build_trainer(cfg, make_env(cfg))
+    env = make_env(cfg)
+    trainer = build_trainer(cfg, env)
     env_s = time.perf_counter() - t
     keys = jnp.stack([jax.random.key(0)])
     hps = stack_hparams([hp])
-    v_init = jax.vmap(trainer.init)
     t = time.perf_counter()
-    abstract = jax.eval_shape(v_init, keys, hps)
-    programs = {"eval_shape": {"trace_lower_s": time.perf_counter() - t, "compile_s": 0.0}}
+    abstract = jax.eval_shape(jax.vmap(trainer.init), keys, hps)
+    programs = {"eval_shape": {"trace_export_s": time.perf_counter() - t, "compile_s": 0.0}}
+    cache = ProgramCache(tempfile.mkdtemp(prefix="ddpg-breakdown-"))  # entries of its own
+    inputs = {"init": (keys, hps), **{name: (abstract, hps) for name in P.NAMES[1:]}}
     lowered = {}
-    for name, fn, fn_args in (
-        ("init", jax.jit(v_init), (keys, hps)),
-        ("warmup", jax.jit(jax.vmap(trainer.warmup), donate_argnums=0), (abstract, hps)),
-        ("chunk", jax.jit(jax.vmap(trainer.chunk), donate_argnums=0), (abstract, hps)),
-        ("evaluate", jax.jit(jax.vmap(trainer.evaluate)), (abstract, hps)),
-    ):
+    for name in P.NAMES:
         t = time.perf_counter()
-        lowered[name] = fn.lower(*fn_args)
-        programs[name] = {"trace_lower_s": time.perf_counter() - t}
+        entry = P._export(name, trainer, keys, hps, abstract)
+        programs[name] = {"trace_export_s": time.perf_counter() - t}
+        key = f"breakdown-{name}"
+        cache.store(key, *entry)
+        t = time.perf_counter()
+        entry = cache.load(name, key)
+        programs[name]["load_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        lowered[name] = P._callable(name, entry, inputs[name])
+        programs[name]["lower_exported_s"] = time.perf_counter() - t
     for name, low in lowered.items():
         t = time.perf_counter()
         low.compile()
@@ -149,13 +169,48 @@ def breakdown(env_name: str, algo: str, preset: str, sets: list[str], total_step
         "run": "breakdown",
         "env": env_name,
         "device": str(jax.devices()[0].device_kind),
-        "cache_dir": cache,
+        "cache_dir": cache_dir,
         "import_s": import_s,
         "env_s": env_s,
-        "trace_lower_total_s": sum(p["trace_lower_s"] for p in programs.values()),
+        "trace_export_total_s": sum(p["trace_export_s"] for p in programs.values()),
+        "load_total_s": sum(p.get("load_s", 0.0) for p in programs.values()),
         "compile_total_s": sum(p["compile_s"] for p in programs.values()),
         "programs": programs,
     }
+
+
+def time_to_score(label: str, argv: list[str], out: Path, cache: Path, launcher, timeout, threshold) -> dict:
+    """A longer `train` run: wall seconds (from the start of compiling, and the whole process)
+    until the first evaluation return ≥ `threshold`."""
+    env = {**os.environ, "DDPG_JAX_CACHE": str(cache)}
+    t = time.perf_counter()
+    proc = subprocess.run(launcher(argv), env=env, capture_output=True, text=True, timeout=timeout)
+    wall = time.perf_counter() - t
+    if proc.returncode != 0:
+        raise RuntimeError(f"{label} run exited {proc.returncode}:\n{(proc.stdout + proc.stderr)[-3000:]}")
+    summary = json.loads((out / "summary.json").read_text())
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines() if x]
+    hit = next((x for x in lines if x.get("eval/episodic_return", -1e9) >= threshold), None)
+    return {
+        "figure": "compile",
+        "run": label,
+        "env": summary["env"],
+        "device": summary["device"],
+        "threshold": threshold,
+        "reached": hit is not None,
+        "env_steps_to_score": hit["step"] if hit else None,
+        "wall_to_score_s": hit["charts/wall_seconds"] if hit else None,
+        "compile_s": float(summary["compile_seconds"]),
+        "process_wall_s": wall,
+        "best_return": max(x.get("eval/episodic_return", -1e9) for x in lines),
+    }
+
+
+def train_argv(args, sets: list[str], out: Path) -> list[str]:
+    """`train` arguments of one run into `out` (without --total-steps)."""
+    argv = ["train", "--env", args.env, "--algo", args.algo, "--preset", args.preset]
+    argv += ["--out", str(out), "--overwrite", "--no-progress"]
+    return argv + [x for kv in sets for x in ("--set", kv)]
 
 
 def main(argv=None, *, launcher: Callable[[list[str]], list[str]] = cli_command) -> int:
@@ -177,6 +232,12 @@ def main(argv=None, *, launcher: Callable[[list[str]], list[str]] = cli_command)
         help="then, in one more process over the warm cache, time tracing vs compiling per program",
     )
     p.add_argument("--breakdown-child", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument(
+        "--score",
+        default=None,
+        metavar="THRESHOLD:STEPS",
+        help="then time to score: a STEPS-step run over the warm cache and one over an empty cache",
+    )
     args = p.parse_args(argv)
     sets = list(args.set)
     if args.tiny:
@@ -203,24 +264,16 @@ def main(argv=None, *, launcher: Callable[[list[str]], list[str]] = cli_command)
     emit = Rows(args.json, meta).emit
 
     try:
-        for i in range(1 + args.warm_runs):
-            label = "cold" if i == 0 else ("warm" if args.warm_runs == 1 else f"warm_{i}")
+        labels = ["cold", "warm_xla"] + [
+            "warm" if args.warm_runs == 1 else f"warm_{i}" for i in range(1, args.warm_runs + 1)
+        ]
+        for i, label in enumerate(labels):
             out = work / f"run_{i}"
             cli_argv = [
-                "train",
-                "--env",
-                args.env,
-                "--algo",
-                args.algo,
-                "--preset",
-                args.preset,
+                *train_argv(args, sets, out),
                 "--total-steps",
                 str(args.total_steps),
-                "--out",
-                str(out),
-                "--overwrite",
-                "--no-progress",
-                *(x for kv in sets for x in ("--set", kv)),
+                *(["--no-program-cache"] if label == "warm_xla" else []),
             ]
             emit(train_once(label, cli_argv, out, cache, launcher, args.timeout))
         if args.breakdown:
@@ -235,6 +288,13 @@ def main(argv=None, *, launcher: Callable[[list[str]], list[str]] = cli_command)
                     f"breakdown exited {proc.returncode}:\n{(proc.stdout + proc.stderr)[-3000:]}"
                 )
             emit(json.loads(proc.stdout.strip().splitlines()[-1]))
+        if args.score:
+            threshold, steps = args.score.split(":")
+            for label, where in (("score_warm", cache), ("score_cold", work / "cold")):
+                where.mkdir(parents=True, exist_ok=True)
+                out = work / label
+                argv = [*train_argv(args, sets, out), "--total-steps", steps]
+                emit(time_to_score(label, argv, out, where, launcher, args.timeout, float(threshold)))
     finally:
         shutil.rmtree(work, ignore_errors=True)
     print(json.dumps(meta))

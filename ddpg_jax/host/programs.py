@@ -1,0 +1,212 @@
+"""A run's four compiled programs — init, warm-up, chunk, evaluation — traced once and kept as
+exported programs in the program cache (`host.program_cache`), then compiled by XLA (in parallel
+threads, from XLA's persistent cache when it has them).
+
+Each is the trainer's function vmapped over the run axis (named `train.RUN_AXIS`, so that a plug-in
+can take a `lax.cond` branch once for all runs) and jitted, with the carry donated to the warm-up
+and the chunk. Every program goes through `jax.export` — traced to StableHLO on flat leaves — whether
+or not the cache is on, so a run from the cache runs the very program a run without it does. When
+all four load from the cache nothing is traced: the carry's abstract shapes are the init program's
+outputs. One status line per program says where it came from and how long it took.
+
+Sharded over several devices the programs are jitted directly (no export, no program cache).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, NamedTuple
+
+import jax
+
+import envs
+from ddpg_jax.config import Config, MBConfig
+from ddpg_jax.host.program_cache import ProgramCache, describe, program_key
+from ddpg_jax.train import RUN_AXIS, Trainer
+
+NAMES = ("init", "warmup", "chunk", "evaluate")
+DONATED = ("warmup", "chunk")  # the carry is donated: it is replaced by the output
+
+
+class Programs(NamedTuple):
+    init: Any  # (keys [W], hps [W]) -> carry
+    warmup: Any  # (carry, hps) -> carry            (carry donated)
+    chunk: Any  # (carry, hps) -> (carry, metrics)  (carry donated)
+    evaluate: Any  # (carry, hps) -> (carry, metrics)
+    abstract: Any  # the carry's ShapeDtypeStructs, [W, ...]
+    seconds: float  # loading or tracing, and compiling, all four
+    loaded: tuple[str, ...]  # the names that came from the program cache
+
+
+def say(line: str) -> None:
+    """One status line on stderr (the progress bar's stream), so a long compile is never silent."""
+    print(line, file=sys.stderr, flush=True)
+
+
+def build(
+    trainer: Trainer,
+    cfg: Config,
+    mb: MBConfig | None,
+    env: Any,
+    keys: jax.Array,
+    hps: Any,
+    sharding: Any,
+    cache: ProgramCache,
+) -> Programs:
+    """The four programs for `keys` [W] and `hps` [W] (already placed on their devices)."""
+    t0 = time.perf_counter()
+    if sharding is not None:
+        return _sharded(trainer, keys, hps, sharding, t0)
+    origin = envs.origin(env)
+    keyed = {}
+    if cache.enabled and origin is not None:
+        parts = {
+            "config": describe(cfg),
+            "model_based": describe(mb),
+            "task": describe(origin),
+            "spec": describe(env.spec),
+            "inputs": describe((keys, hps)),
+        }
+        keyed = {name: program_key(name, parts) for name in NAMES}
+    elif cache.enabled:
+        say(f"{cfg.env}: program cache off for this run: its task is not from the registry")
+    exported: dict[str, tuple[Any, Any, Any]] = {}
+    for name in keyed:
+        t = time.perf_counter()
+        entry = cache.load(name, keyed[name])
+        if entry is not None:
+            exported[name] = entry
+            say(f"{cfg.env}: {name} loaded from the program cache ({time.perf_counter() - t:.1f} s)")
+    loaded = tuple(exported)
+    traced = [name for name in NAMES if name not in exported]
+    if traced:
+        t = time.perf_counter()
+        say(f"{cfg.env}: tracing {', '.join(traced)} for {keys.shape[0]} run(s) × {cfg.num_envs} env(s) …")
+        if "init" in exported:
+            abstract = _abstract(exported["init"])
+        else:
+            abstract = jax.eval_shape(jax.vmap(trainer.init), keys, hps)
+        for name in traced:
+            exported[name] = _export(name, trainer, keys, hps, abstract)
+            if name in keyed:
+                cache.store(keyed[name], *exported[name])
+        say(f"{cfg.env}: traced and exported {', '.join(traced)} in {time.perf_counter() - t:.1f} s")
+    abstract = _abstract(exported["init"])
+    t = time.perf_counter()
+    xla = XLACacheEvents()
+    inputs = {"init": (keys, hps), **{name: (abstract, hps) for name in NAMES[1:]}}
+    compiled = compile_all([_callable(name, exported[name], inputs[name]) for name in NAMES])
+    say(
+        f"{cfg.env}: compiled {', '.join(NAMES)} in {time.perf_counter() - t:.1f} s on "
+        f"{jax.devices()[0].device_kind} (XLA's persistent cache: {xla.close()})"
+    )
+    return Programs(*compiled, abstract=abstract, seconds=time.perf_counter() - t0, loaded=loaded)
+
+
+def _function(name: str, trainer: Trainer):
+    if name == "init":
+        return jax.vmap(trainer.init)
+    if name == "evaluate":
+        return jax.vmap(trainer.evaluate)
+    return jax.vmap(trainer.warmup if name == "warmup" else trainer.chunk, axis_name=RUN_AXIS)
+
+
+def _export(name: str, trainer: Trainer, keys, hps, abstract) -> tuple[Any, Any, Any]:
+    """(Exported on flat leaves, input tree, output tree) of program `name`: traces it once."""
+    args = (keys, hps) if name == "init" else (abstract, hps)
+    leaves, in_tree = jax.tree.flatten(args)
+    fn = _function(name, trainer)
+    out_tree = []
+
+    def flat(*leaves):
+        out, tree = jax.tree.flatten(fn(*jax.tree.unflatten(in_tree, leaves)))
+        out_tree.append(tree)
+        return tuple(out)
+
+    specs = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
+    exported = jax.export.export(jax.jit(flat))(*specs)
+    return exported, in_tree, out_tree[0]
+
+
+def _abstract(entry: tuple[Any, Any, Any]) -> Any:
+    """The carry's abstract shapes from the init program's outputs."""
+    exported, _, out_tree = entry
+    return jax.tree.unflatten(out_tree, [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in exported.out_avals])
+
+
+def _callable(name: str, entry: tuple[Any, Any, Any], example: tuple) -> Any:
+    """A lowered (not yet compiled) program that takes and returns the trees, from an Exported."""
+    exported, in_tree, out_tree = entry
+    leaves = jax.tree.leaves(example)
+    donate = tuple(range(len(jax.tree.leaves(example[0])))) if name in DONATED else ()
+    jitted = jax.jit(exported.call, donate_argnums=donate)
+    specs = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
+    return _Tree(jitted.lower(*specs), in_tree, out_tree)
+
+
+class _Tree:
+    """A lowered flat program; `compile()` gives a callable on the trees (what `drive` calls)."""
+
+    def __init__(self, lowered, in_tree, out_tree):
+        self.lowered, self.in_tree, self.out_tree = lowered, in_tree, out_tree
+
+    def compile(self):
+        compiled, in_tree, out_tree = self.lowered.compile(), self.in_tree, self.out_tree
+
+        @functools.wraps(compiled)
+        def call(*args):
+            leaves, tree = jax.tree.flatten(args)
+            if tree != in_tree:
+                raise TypeError(f"program called with {tree}, compiled for {in_tree}")
+            return jax.tree.unflatten(out_tree, compiled(*leaves))
+
+        return call
+
+
+def _sharded(trainer: Trainer, keys, hps, sharding, t0: float) -> Programs:
+    """Several devices: the four programs jitted with the run axis sharded (no export, no cache)."""
+    jit = functools.partial(jax.jit, out_shardings=sharding)
+    abstract = jax.eval_shape(jax.vmap(trainer.init), keys, hps)
+    lowered = [
+        jit(_function(name, trainer), donate_argnums=0 if name in DONATED else ()).lower(
+            *((keys, hps) if name == "init" else (abstract, hps))
+        )
+        for name in NAMES
+    ]
+    compiled = compile_all(lowered)
+    say(f"compiled {', '.join(NAMES)} for {keys.shape[0]} runs sharded over {len(jax.devices())} devices")
+    return Programs(*compiled, abstract=abstract, seconds=time.perf_counter() - t0, loaded=())
+
+
+def compile_all(lowered: list[Any]) -> list[Any]:
+    """Compile several lowered programs at once: XLA compiles outside the GIL, so the programs of a
+    run (each holding its own copy of the physics) build in parallel threads. Compiled code does not
+    depend on it: the same HLO gives the same executable."""
+    if len(lowered) == 1 or os.environ.get("DDPG_JAX_SERIAL_COMPILE") == "1":
+        return [low.compile() for low in lowered]
+    with ThreadPoolExecutor(max_workers=len(lowered)) as pool:
+        return list(pool.map(lambda low: low.compile(), lowered))
+
+
+class XLACacheEvents:
+    """Counts XLA's persistent compilation cache loads and compiles from now until `close()`."""
+
+    HIT, MISS = "/jax/compilation_cache/cache_hits", "/jax/compilation_cache/cache_misses"
+
+    def __init__(self):
+        self.counts = {self.HIT: 0, self.MISS: 0}
+        jax.monitoring.register_event_listener(self._listen)
+
+    def _listen(self, event: str, **_: Any) -> None:
+        if event in self.counts:
+            self.counts[event] += 1
+
+    def close(self) -> str:
+        """Stop counting; "N loaded, M compiled" (programs quicker to compile than
+        `jax_persistent_cache_min_compile_time_secs` are neither)."""
+        jax.monitoring.unregister_event_listener(self._listen)
+        return f"{self.counts[self.HIT]} loaded, {self.counts[self.MISS]} compiled"

@@ -1,0 +1,209 @@
+"""The program cache (`host.program_cache`): a second identical run traces nothing and gives the same
+bits; every key part misses when changed; a corrupt entry warns and is recompiled; the switch off;
+`cache info` / `cache clear`; two processes filling the same entries at once.
+
+Runs are tiny pendulum_swingup runs through the CLI, each cache in a directory of its own."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from ddpg_jax import cli
+from ddpg_jax.config import Config, MBConfig
+from ddpg_jax.host import program_cache, programs
+
+TINY = [
+    "num_envs=4",
+    "batch_size=32",
+    "eval_every=128",
+    "warmup_steps=64",
+    "replay_capacity=4096",
+    "eval_episodes=2",
+    "episode_length=50",
+    "actor_hidden=32,32",
+    "critic_hidden=32,32",
+    "updates_per_step=1",
+]
+ARGV = ["train", "--env", "pendulum_swingup", "--total-steps", "320", "--no-progress"]
+ARGV += [x for item in TINY for x in ("--set", item)]
+CLOCKS = ("charts/SPS", "charts/wall_seconds")
+
+
+@pytest.fixture
+def lowerings(monkeypatch):
+    """The names of the programs traced (none when all come from the cache)."""
+    seen: list[str] = []
+    export = programs._export
+
+    def counted(name, *args):
+        seen.append(name)
+        return export(name, *args)
+
+    monkeypatch.setattr(programs, "_export", counted)
+    return seen
+
+
+def train(out: Path, capsys, *extra: str) -> tuple[list[dict], str]:
+    assert cli.main([*ARGV, "--out", str(out), *extra]) == 0
+    err = capsys.readouterr().err
+    return strip((out / "metrics.jsonl").read_text().splitlines()), err
+
+
+def strip(lines: list[str]) -> list[dict]:
+    return [{k: v for k, v in json.loads(t).items() if k not in CLOCKS} for t in lines]
+
+
+@pytest.fixture(scope="module")
+def cold(tmp_path_factory):
+    """One cold run into a fresh cache: (its cache directory, its metrics, its stderr)."""
+    root = tmp_path_factory.mktemp("cold")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("DDPG_JAX_CACHE", str(root / "cache"))
+        assert cli.main([*ARGV, "--out", str(root / "run")]) == 0
+    return root / "cache", strip((root / "run" / "metrics.jsonl").read_text().splitlines())
+
+
+@pytest.fixture
+def cache_dir(cold, tmp_path, monkeypatch):
+    """A copy of the cold run's cache, as this test's $DDPG_JAX_CACHE."""
+    root = tmp_path / "cache"
+    shutil.copytree(cold[0], root)
+    monkeypatch.setenv("DDPG_JAX_CACHE", str(root))
+    return root
+
+
+def test_a_second_run_loads_every_program_and_equals_the_first(tmp_path, cold, cache_dir, lowerings, capsys):
+    runs = program_cache.info(cache_dir)["last_runs"]
+    assert runs[-1]["misses"] == list(programs.NAMES) and runs[-1]["hits"] == []  # the cold run
+    assert len(list((cache_dir / "programs").glob("*.prog"))) == 4
+    second, err = train(tmp_path / "b", capsys)
+    assert lowerings == []  # nothing traced
+    for name in programs.NAMES:
+        assert f"pendulum_swingup: {name} loaded from the program cache" in err
+    assert second == cold[1]  # bitwise, every metric of every chunk
+    runs = program_cache.info(cache_dir)["last_runs"]
+    assert runs[-1]["hits"] == list(programs.NAMES) and runs[-1]["misses"] == []
+
+
+def test_the_switch(cache_dir, monkeypatch):
+    """--no-program-cache reaches the driver, and a disabled cache neither loads nor stores."""
+    seen = {}
+
+    def stand_in(*args, **kwargs):
+        seen.update(kwargs)
+        raise KeyboardInterrupt  # only the arguments matter
+
+    monkeypatch.setattr(cli, "train_run", stand_in)
+    with pytest.raises(KeyboardInterrupt):
+        cli.cmd_train(cli.Train(env="pendulum_swingup", no_program_cache=True))
+    assert seen["program_cache"] is False
+    off = program_cache.ProgramCache(cache_dir / "programs", enabled=False)
+    entry = sorted((cache_dir / "programs").glob("*.prog"))[0]
+    assert off.load("init", entry.stem) is None and off.hits == off.misses == []
+    before = sorted(p.name for p in (cache_dir / "programs").iterdir())
+    off.store("new", None, None, None)
+    off.record("run")
+    assert sorted(p.name for p in (cache_dir / "programs").iterdir()) == before
+
+
+def test_a_corrupt_entry_warns_and_is_traced_again(tmp_path, cold, cache_dir, lowerings, capsys):
+    victim = sorted((cache_dir / "programs").glob("*.prog"))[0]
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])  # cut short, as by a crash
+    second, err = train(tmp_path / "b", capsys)
+    warnings = [line for line in err.splitlines() if "warning: program cache entry" in line]
+    assert len(warnings) == 1 and victim.name in warnings[0] and "checksum" in warnings[0]
+    assert len(lowerings) == 1  # that one program, traced again and rewritten
+    assert second == cold[1]
+    lowerings.clear()
+    train(tmp_path / "c", capsys)
+    assert lowerings == []
+
+
+def test_every_key_part_changes_the_key(monkeypatch):
+    cfg, mb = Config(env="pendulum_swingup"), MBConfig()
+    keys = jnp.stack([jax.random.key(0)] * 2)
+    parts = {
+        "config": program_cache.describe(cfg),
+        "model_based": program_cache.describe(None),
+        "task": {"name": "pendulum_swingup", "overrides": (), "x64": False, "episode_length": None},
+        "spec": {"obs_dim": 3},
+        "inputs": program_cache.describe((keys, jnp.zeros((2,)))),
+        "sharding": "None",
+    }
+    base = program_cache.program_key("chunk", parts)
+    assert program_cache.program_key("chunk", parts) == base  # deterministic
+    changed = {
+        "config": program_cache.describe(dataclasses.replace(cfg, batch_size=65)),
+        "model_based": program_cache.describe(mb),
+        "task": {**parts["task"], "episode_length": 50},
+        "spec": {"obs_dim": 4},
+        "inputs": program_cache.describe((jnp.stack([jax.random.key(0)] * 3), jnp.zeros((3,)))),
+        "sharding": "NamedSharding(runs)",
+    }
+    seen = {base, program_cache.program_key("warmup", parts)}
+    for k, v in changed.items():
+        seen.add(program_cache.program_key("chunk", {**parts, k: v}))
+    monkeypatch.setattr(program_cache, "source_hash", lambda: "an edited source file")
+    seen.add(program_cache.program_key("chunk", parts))
+    monkeypatch.undo()
+    monkeypatch.setattr(program_cache, "versions", lambda: {"jax": "0.0.0"})
+    seen.add(program_cache.program_key("chunk", parts))
+    monkeypatch.undo()
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") + " --xla_cpu_enable_fast_math=true")
+    seen.add(program_cache.program_key("chunk", parts))
+    monkeypatch.undo()
+    monkeypatch.setattr(program_cache, "device_fingerprint", lambda: {"kind": "NVIDIA H100", "count": 1})
+    seen.add(program_cache.program_key("chunk", parts))
+    assert len(seen) == 2 + len(changed) + 4
+
+
+def test_cache_info_and_clear(cache_dir, capsys):
+    assert cli.main(["cache", "info"]) == 0
+    out = capsys.readouterr().out
+    assert f"{cache_dir}: 4 programs" in out and "compiled init, warmup, chunk, evaluate" in out
+    assert cli.main(["cache", "clear"]) == 0
+    assert "removed" in capsys.readouterr().out
+    assert not list((cache_dir / "programs").glob("*.prog"))
+
+
+WRITER = """
+import sys
+from ddpg_jax.host import program_cache
+cache = program_cache.ProgramCache(sys.argv[1])
+exported = program_cache.ProgramCache(sys.argv[1]).load("x", "source")[0]
+for _ in range(int(sys.argv[2])):
+    cache.store("shared", exported, None, None)
+"""
+
+
+def test_two_processes_fill_the_same_entry_at_once(tmp_path, cache_dir):
+    """Two processes store the same entry 20 times each, at once: one whole file is left (it passes
+    its checksum and loads), and no temporary file."""
+    directory = cache_dir / "programs"
+    shutil.copy(sorted(directory.glob("*.prog"))[0], directory / "source.prog")
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", WRITER, str(directory), "20"], env=env, stderr=subprocess.PIPE
+        )
+        for _ in range(2)
+    ]
+    for p in procs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err.decode()[-2000:]
+    assert not list(directory.glob("*.tmp"))
+    loaded = program_cache.ProgramCache(directory).load("shared", "shared")
+    assert (
+        loaded is not None
+        and loaded[0].serialize() == program_cache.ProgramCache(directory).load("s", "source")[0].serialize()
+    )
