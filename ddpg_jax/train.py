@@ -28,6 +28,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+import envs
 from ddpg_jax import agents
 from ddpg_jax.config import Config, HParams
 from ddpg_jax.noise import NoiseParams, make_noise
@@ -121,8 +122,7 @@ def make_train(
         episode_length=episode_length(cfg, env),
     )
     noise = make_noise(cfg.noise, act_dim)
-    reset_envs = jax.vmap(env.reset)
-    step_envs = jax.vmap(env.step)
+    reset_envs, step_envs = envs.batched(env)  # one flat env axis under the host's run vmap
     # Keys split per iteration: the plug-in's comes last and only when there is one, so the plain
     # loop's streams do not depend on plug-ins existing.
     extra = 0 if plugin is None else 1
@@ -323,13 +323,14 @@ def evaluate_policy(
       eval/discounted_returns: [episodes] Σ γ^t r_t from the first state,
       eval/q_initial: [episodes] the critic's Q(s_0, μ(s_0)) — DDPG Fig. 3 compares it to the above.
     """
-    states = jax.vmap(env.reset)(jax.random.split(key, episodes))
+    reset_envs, step_envs = envs.batched(env)
+    states = reset_envs(jax.random.split(key, episodes))
     q0 = agent.value(agent_state, states.obs)
 
     def one(carry, t):
         states, alive, ret, disc = carry
         action = agent.policy(agent_state, states.obs)
-        states = jax.vmap(env.step)(states, action)
+        states = step_envs(states, action)
         ret = ret + alive * states.reward
         disc = disc + alive * (hp.gamma**t) * states.reward
         alive = alive * (1.0 - (states.terminated | states.truncated).astype(jnp.float32))

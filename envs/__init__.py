@@ -8,15 +8,18 @@
 Importing this package loads no simulator; `names()` imports Playground and Brax, `make` loads.
 """
 
+from envs.batched import Batched, batched
 from envs.core import Env, EnvSpec, EnvState, Model, make_model
 from envs.registry import SHORT_IDS, make, names, origin, register
 
 __all__ = [
     "SHORT_IDS",
+    "Batched",
     "Env",
     "EnvSpec",
     "EnvState",
     "Model",
+    "batched",
     "make",
     "make_model",
     "names",

@@ -17,9 +17,9 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 import mujoco
-from mujoco import mjx
 
 from envs.core import Env, EnvSpec
+from envs.mjx_import import mjx
 from envs.physics import Layout, Physics, model_over
 
 

@@ -22,9 +22,10 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from envs.core import Model, Stepped, make_model
+from envs.mjx_import import mjx
+from envs.traced import traced_once
 
 
 @dataclasses.dataclass(frozen=True)
@@ -240,6 +241,8 @@ def model_over(
         cheap_init: `init` runs no physics, so `autoreset` samples it on every step and observes it
             inside the step's loop; otherwise the reset runs in a gated loop of its own.
     """
+
+    init = traced_once(init)  # Playground's reset builds and forwards a whole `mjx.Data`: dead here
 
     def advance(x, u, restart=None):
         return physics.advance(

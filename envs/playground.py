@@ -22,9 +22,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import mujoco
-from mujoco import mjx
 
 from envs.core import Env, EnvSpec
+from envs.mjx_import import mjx
 from envs.physics import Layout, Physics, model_over
 
 # Tasks with acceleration-stage sensors whose observation reads none of them (checked against

@@ -16,6 +16,7 @@ Compiling MJX programs is nearly all of the cost (5-90 s per task and program on
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 
@@ -474,3 +475,83 @@ def test_mjcf_task_registers_and_steps():
     s = step(step(s, jnp.array([1.0])), jnp.array([1.0]))  # third step: truncated, back to rest
     assert bool(s.truncated) and int(s.t) == 0
     np.testing.assert_array_equal(s.obs, [0.0, 0.0])
+
+
+def test_batched_merges_outer_vmaps_bitwise_and_traces_the_step_once():
+    """`envs.batched`: under an outer `vmap` (the host's run axis) the env axis is merged, so the
+    results are bitwise those of nested `vmap`s on the CPU, and the physics is traced once for
+    every program and batch size (`envs.traced`)."""
+    env = envs.make("pendulum_swingup")
+    traces = []
+    model = dataclasses.replace(env.model, autoreset=_counting(env.model.autoreset, traces))
+    counted = envs.Env(spec=env.spec, model=model)
+    reset_envs, step_envs = envs.batched(counted)
+    assert envs.batched(counted) is envs.batched(counted)  # one pair per env: shared traces
+
+    def run(step, reset, key):  # 2 runs × 3 envs × 4 steps
+        states = reset(jax.random.split(key, 3))
+
+        def one(s, k):
+            s = step(s, jax.random.uniform(k, (3, env.spec.act_dim), minval=-1.0, maxval=1.0))
+            return s, (s.reward, s.physics)
+
+        return jax.lax.scan(one, states, jax.random.split(key, 4))[1]
+
+    keys = jax.random.split(jax.random.key(3), 2)
+    nested = jax.jit(jax.vmap(functools.partial(run, jax.vmap(env.step), jax.vmap(env.reset))))(keys)
+    flat_program = jax.vmap(functools.partial(run, step_envs, reset_envs))
+    flat = jax.jit(flat_program)(keys)
+    for a, b in zip(nested, flat, strict=True):
+        assert a.shape == b.shape and a.shape[:3] == (2, 4, 3)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # the physics' Python ran once (`envs.traced`): one env's step, replayed at 3 and at 2 × 3 envs
+    assert len(traces) == 1
+    jax.jit(lambda k: jax.tree.map(lambda x: 2 * x, flat_program(k))).lower(keys)  # another program
+    assert len(traces) == 1  # ... traced nothing again
+    # a third level (runs × hyper-parameters × envs) merges too
+    deeper = jax.jit(jax.vmap(flat_program))(jnp.stack([keys, keys]))
+    np.testing.assert_array_equal(np.asarray(deeper[0][1]), np.asarray(flat[0]))
+    assert len(traces) == 1
+
+
+def _counting(fn, traces):
+    def counted(*args):
+        traces.append(jnp.shape(args[0]))
+        return fn(*args)
+
+    return counted
+
+
+def test_traced_once_replays_without_dead_code_bitwise_and_under_transforms():
+    """`envs.traced.traced_once`: one trace per input shapes; the replay equals `fn` bitwise under
+    jit and vmap, differentiates like it, and holds only live equations (Playground's reset
+    forwards a whole `mjx.Data` its initial state does not read)."""
+    from envs.traced import _AVAILABLE, _trace, traced_once
+
+    calls = []
+
+    def fn(x, y):
+        calls.append(1)
+        dead = jnp.sin(x) @ jnp.cos(x).T  # no output reads it
+        del dead
+        return {"a": jnp.tanh(x * y), "b": x.sum()}
+
+    lean = traced_once(fn)
+    x, y = jnp.linspace(-1.0, 1.0, 6).reshape(2, 3), jnp.float32(0.7)
+    for got, want in ((lean(x, y), fn(x, y)), (jax.jit(lean)(x, y), jax.jit(fn)(x, y))):
+        np.testing.assert_array_equal(got["a"], want["a"])
+        np.testing.assert_array_equal(got["b"], want["b"])
+    xs = jnp.stack([x, 2 * x])
+    np.testing.assert_array_equal(jax.vmap(lean, (0, None))(xs, y)["a"], jax.vmap(fn, (0, None))(xs, y)["a"])
+    np.testing.assert_allclose(
+        jax.jacfwd(lambda v: lean(v, y)["a"])(x), jax.jacfwd(lambda v: fn(v, y)["a"])(x)
+    )
+    if not _AVAILABLE:
+        pytest.skip("this JAX release lacks the internals traced_once replays with")
+    assert len(calls) == 1 + 4  # lean: once, for (2, 3) whatever the transform; fn: eager, jit, vmap, jacfwd
+    live = _trace(fn, jax.tree.structure((x, y)), (jax.typeof(x), jax.typeof(y)))[0]
+    assert "cos" not in str(live) and "tanh" in str(live)
+    init = envs.make("cartpole_swingup").model.init  # traced_once over Playground's reset
+    key = jax.random.key(0)
+    assert len(jax.make_jaxpr(init.__wrapped__)(key).eqns) > 1000
+    assert len(_trace(init.__wrapped__, jax.tree.structure((key,)), (jax.typeof(key),))[0].eqns) < 60
