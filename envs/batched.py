@@ -1,25 +1,23 @@
-"""Batched `reset` and `step` of an `Env`: one flat batch axis, traced once per batch shape.
+"""Batched `reset` and `step` of an `Env`, traced once per batch shape.
 
     reset_envs, step_envs = envs.batched(env)     # reset_envs(keys [N]) -> EnvState [N]
-    states = step_envs(states, actions [N, A])    # like jax.vmap(env.step)
+    states = step_envs(states, actions [N, A])    # same as jax.vmap(env.step), bitwise
 
-Tracing the MJX step is most of a cold start's tracing, and `jax.vmap` multiplies it: a trainer's
-programs (init, warm-up, chunk, evaluation) are vmapped over runs as well, so a plain
-`jax.vmap(env.step)` is traced inside each program, and batched twice, through the fixed-point
-batching of MJX's `while_loop`s at both levels. Here:
+Tracing the MJX step is most of a cold start's tracing, and a trainer traces it in each of its
+programs (init, warm-up, chunk, evaluation). Here the batched function is
+`jax.jit(jax.vmap(traced_once(fn)), inline=True)`:
 
-- `jax.vmap` of a batched function merges the new axis into the batch axis (`[W, N] -> [W·N]`) and
-  calls the batched function once: the physics is batched once, however many `vmap`s sit above;
-- the batched function is `jax.jit(jax.vmap(traced_once(fn)), inline=True)`: `fn` is traced
-  once, without its dead code (`envs.traced`), JAX's trace cache keys the batched function on the
-  argument shapes, so every program of a process that steps the same number of envs reuses one
-  trace, and `inline` pastes it into each program, so XLA sees the program it saw before (no
-  call boundary).
+- `traced_once` (`envs.traced`) runs `fn`'s Python once, dropping its dead code;
+- JAX's trace cache keys the jitted function on the argument shapes, so the programs of a process
+  that step the same number of envs share one batched trace;
+- `inline` pastes that trace into each program, so XLA compiles the program it would without the
+  wrapper (no call boundary: a call-structured program compiled 7 s slower, RESULTS.md).
 
-Each env's result is computed by the same operations as under nested `vmap`s; on the CPU the two
-are bitwise equal (tests/test_envs.py). The merged function supports `jit` and `vmap`, not
-differentiation of the batched call itself (`jax.custom_batching.custom_vmap`); differentiate
-`env.model`'s functions instead, as the planners do.
+The host's vmap over runs still batches the inlined step once per program. Merging the run axis
+into the env axis instead (a `custom_vmap` that reshapes [W, N] to [W·N]) saved another 1.3 s of
+tracing on cartpole (15.0 vs 16.3 s over four programs, CPU) but made XLA compile the physics for
+a different shape, and the CPU results moved by 7e-7 after 30 steps: enough to change a seed's
+training run. Bitwise reproducibility of recorded runs is worth more than 8% of tracing.
 """
 
 from __future__ import annotations
@@ -29,8 +27,6 @@ from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
-import jax.numpy as jnp
-from jax.custom_batching import custom_vmap
 
 from envs.core import Env
 from envs.traced import traced_once
@@ -47,31 +43,16 @@ def batched(env: Env) -> Batched:
     try:
         return _batched(env)
     except TypeError:  # not hashable: a pair of its own
-        return Batched(reset=flat_vmap(env.reset), step=flat_vmap(env.step))
+        return _pair(env)
 
 
 @functools.cache
 def _batched(env: Env) -> Batched:
-    return Batched(reset=flat_vmap(env.reset), step=flat_vmap(env.step))
+    return _pair(env)
 
 
-def flat_vmap(fn: Callable) -> Callable:
-    """`jax.vmap(fn)` (over axis 0 of every argument) whose own `vmap`s merge into its batch axis."""
-    once = jax.jit(jax.vmap(traced_once(fn)), inline=True)
+def _pair(env: Any) -> Batched:
+    def batch(fn):
+        return jax.jit(jax.vmap(traced_once(fn)), inline=True)
 
-    @custom_vmap
-    def merged(*args):
-        return once(*args)
-
-    @merged.def_vmap
-    def merge(axis_size: int, in_batched: list[Any], *args):
-        def lead(x, is_batched):  # [W, N, ...] -> [W·N, ...]; an unbatched argument is broadcast
-            x = x if is_batched else jnp.broadcast_to(x, (axis_size, *jnp.shape(x)))
-            return x.reshape(axis_size * x.shape[1], *x.shape[2:])
-
-        flat = [jax.tree.map(lead, a, b) for a, b in zip(args, in_batched, strict=True)]
-        out = merged(*flat)
-        out = jax.tree.map(lambda x: x.reshape(axis_size, x.shape[0] // axis_size, *x.shape[1:]), out)
-        return out, jax.tree.map(lambda _: True, out)
-
-    return merged
+    return Batched(reset=batch(env.reset), step=batch(env.step))

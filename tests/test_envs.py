@@ -477,10 +477,10 @@ def test_mjcf_task_registers_and_steps():
     np.testing.assert_array_equal(s.obs, [0.0, 0.0])
 
 
-def test_batched_merges_outer_vmaps_bitwise_and_traces_the_step_once():
-    """`envs.batched`: under an outer `vmap` (the host's run axis) the env axis is merged, so the
-    results are bitwise those of nested `vmap`s on the CPU, and the physics is traced once for
-    every program and batch size (`envs.traced`)."""
+def test_batched_equals_nested_vmaps_bitwise_and_traces_the_step_once():
+    """`envs.batched`: under an outer `vmap` (the host's run axis) the results are bitwise those of
+    plain nested `vmap`s on the CPU, and the physics' Python runs once for every program and
+    batch size (`envs.traced`)."""
     env = envs.make("pendulum_swingup")
     traces = []
     model = dataclasses.replace(env.model, autoreset=_counting(env.model.autoreset, traces))
@@ -499,19 +499,16 @@ def test_batched_merges_outer_vmaps_bitwise_and_traces_the_step_once():
 
     keys = jax.random.split(jax.random.key(3), 2)
     nested = jax.jit(jax.vmap(functools.partial(run, jax.vmap(env.step), jax.vmap(env.reset))))(keys)
-    flat_program = jax.vmap(functools.partial(run, step_envs, reset_envs))
-    flat = jax.jit(flat_program)(keys)
-    for a, b in zip(nested, flat, strict=True):
+    program = jax.vmap(functools.partial(run, step_envs, reset_envs))
+    got = jax.jit(program)(keys)
+    for a, b in zip(nested, got, strict=True):
         assert a.shape == b.shape and a.shape[:3] == (2, 4, 3)
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    # the physics' Python ran once (`envs.traced`): one env's step, replayed at 3 and at 2 × 3 envs
     assert len(traces) == 1
-    jax.jit(lambda k: jax.tree.map(lambda x: 2 * x, flat_program(k))).lower(keys)  # another program
-    assert len(traces) == 1  # ... traced nothing again
-    # a third level (runs × hyper-parameters × envs) merges too
-    deeper = jax.jit(jax.vmap(flat_program))(jnp.stack([keys, keys]))
-    np.testing.assert_array_equal(np.asarray(deeper[0][1]), np.asarray(flat[0]))
-    assert len(traces) == 1
+    jax.jit(lambda k: jax.tree.map(lambda x: 2 * x, program(k))).lower(keys)  # another program
+    deeper = jax.jit(jax.vmap(program))(jnp.stack([keys, keys]))  # a third vmap level
+    np.testing.assert_array_equal(np.asarray(deeper[0][1]), np.asarray(got[0]))
+    assert len(traces) == 1  # ... traced the physics' Python no more
 
 
 def _counting(fn, traces):
