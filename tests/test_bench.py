@@ -128,7 +128,7 @@ if argv[argv.index("--total-steps") + 1] != "1":  # a time-to-score run: it gets
     lines.append({"step": 1280, "charts/wall_seconds": compile_s + 0.3, "eval/episodic_return": 150.0})
 (out / "metrics.jsonl").write_text("".join(json.dumps(x) + "\\n" for x in lines))
 summary = {"env": argv[argv.index("--env") + 1], "algo": "ddpg", "preset": "fast", "device": "cpu",
-           "compile_seconds": compile_s, "train_seconds": 0.05, "env_steps": 640}
+           "compile_seconds": compile_s, "train_seconds": 0.05, "eval_seconds": 0.02, "env_steps": 640}
 (out / "summary.json").write_text(json.dumps(summary))
 time.sleep(0.05)
 """
@@ -166,6 +166,7 @@ def test_compile_time_cold_then_warm_over_one_fresh_cache(tmp_path):
     assert (warm["compile_s"], cold["compile_s"]) == (0.2, 0.4)  # the second cache was empty
     assert warm["env_steps_to_score"] == 1280 and warm["wall_to_score_s"] == pytest.approx(0.5)
     assert cold["wall_to_score_s"] == pytest.approx(0.7) and cold["best_return"] == 150.0
+    assert (cold["train_s"], cold["eval_s"]) == (0.05, 0.02)
     rows = rows[:4]
     # cold; warm with XLA's cache alone (--no-program-cache); warm with the program cache too
     assert [r["run"] for r in rows] == ["cold", "warm_xla", "warm_1", "warm_2"]

@@ -95,6 +95,15 @@ def test_a_second_run_loads_every_program_and_equals_the_first(tmp_path, cold, c
     assert runs[-1]["hits"] == list(programs.NAMES) and runs[-1]["misses"] == []
 
 
+def test_a_longer_run_loads_the_programs_of_a_shorter_one(tmp_path, cold, cache_dir, lowerings, capsys):
+    """total_steps (like checkpoint_every and keep_checkpoints) is read by the host only: not in
+    the key. The longer run's first chunks are the shorter run's, bit for bit."""
+    assert cli.main([*ARGV, "--out", str(tmp_path / "long"), "--total-steps", "640"]) == 0
+    assert lowerings == []
+    longer = strip((tmp_path / "long" / "metrics.jsonl").read_text().splitlines())
+    assert len(longer) > len(cold[1]) and longer[: len(cold[1])] == cold[1]
+
+
 def test_the_switch(cache_dir, monkeypatch):
     """--no-program-cache reaches the driver, and a disabled cache neither loads nor stores."""
     seen = {}

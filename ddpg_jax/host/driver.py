@@ -279,15 +279,18 @@ def drive(
         ckpt.save(warmup_steps, state, {"chunks_done": 0, "histories": histories})
 
     bar = progress_bar(progress, total=cfg.num_chunks, initial=start_chunk, desc=cfg.env)
-    train_s = 0.0
+    train_s = eval_s = 0.0  # chunks and evaluations; the evaluations' part
     try:
         for c in range(start_chunk, cfg.num_chunks):
             t_chunk = time.perf_counter()
             state, metrics = chunk(state, hps)
+            jax.block_until_ready(metrics)
+            t_eval = time.perf_counter()
             state, evaluation = evaluate(state, hps)
             metrics = jax.device_get({**metrics, **evaluation})
             dt = time.perf_counter() - t_chunk
             train_s += dt
+            eval_s += time.perf_counter() - t_eval
             env_steps = warmup_steps + (c + 1) * env_steps_per_chunk
             for i, (run, logger) in enumerate(zip(runs, loggers, strict=False)):
                 m = to_host({k: v[i] for k, v in metrics.items()})
@@ -335,6 +338,7 @@ def drive(
             "best_eval_return": max((h["return"] for h in history), default=float("nan")),
             "env_steps": total_env_steps(cfg),
             "train_seconds": train_s,
+            "eval_seconds": eval_s,
             "compile_seconds": compile_s,
             "runs_in_program": num,
             "device": device,

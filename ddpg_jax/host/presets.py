@@ -61,7 +61,9 @@ def fast(env: str, algo: str = "ddpg") -> tuple[Config, HParams]:
         critic_hidden=(256, 256),
         norm="layer",
         noise="gaussian",
-        eval_every=10_000,
+        # An evaluation (8 episodes of 1 000 sequential steps, ~0.4 s on an H100) costs more than
+        # 10 K env steps of training on cartpole: every 30 K it costs less (issue #19).
+        eval_every=30_000,
         eval_episodes=8,
     )
     # Learning rates 1e-3 and tau 0.01: on the CPU default job (150 K steps, seed 0) these reached

@@ -14,6 +14,7 @@ Sharded over several devices the programs are jitted directly (no export, no pro
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 import sys
@@ -29,6 +30,9 @@ from ddpg_jax.host.program_cache import ProgramCache, describe, program_key
 from ddpg_jax.train import RUN_AXIS, Trainer
 
 NAMES = ("init", "warmup", "chunk", "evaluate")
+# Config fields only the host reads (how many chunks, how often to checkpoint): not in the key, so
+# a longer run, or a resume to more steps, loads the programs of a shorter one.
+HOST_ONLY = {"total_steps": 0, "checkpoint_every": 1, "keep_checkpoints": 1}
 DONATED = ("warmup", "chunk")  # the carry is donated: it is replaced by the output
 
 
@@ -65,7 +69,7 @@ def build(
     keyed = {}
     if cache.enabled and origin is not None:
         parts = {
-            "config": describe(cfg),
+            "config": describe(dataclasses.replace(cfg, **HOST_ONLY)),
             "model_based": describe(mb),
             "task": describe(origin),
             "spec": describe(env.spec),

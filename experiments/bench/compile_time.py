@@ -201,6 +201,8 @@ def time_to_score(label: str, argv: list[str], out: Path, cache: Path, launcher,
         "env_steps_to_score": hit["step"] if hit else None,
         "wall_to_score_s": hit["charts/wall_seconds"] if hit else None,
         "compile_s": float(summary["compile_seconds"]),
+        "train_s": float(summary["train_seconds"]),  # chunks and evaluations
+        "eval_s": summary.get("eval_seconds"),  # the evaluations' part
         "process_wall_s": wall,
         "best_return": max(x.get("eval/episodic_return", -1e9) for x in lines),
     }
