@@ -148,6 +148,10 @@ def test_compile_time_breakdown_times_every_program_of_a_run(probe_env):
     assert row["trace_export_total_s"] == pytest.approx(sum(p["trace_export_s"] for p in programs.values()))
     assert row["load_total_s"] == pytest.approx(sum(p.get("load_s", 0) for p in programs.values()))
     assert row["compile_total_s"] == pytest.approx(sum(p["compile_s"] for p in programs.values()))
+    lines = row["chunk_equations_by_line"]  # the chunk's jaxpr, equations per source line
+    counts = [x["equations"] for x in lines]
+    assert len(lines) == 12 and counts == sorted(counts, reverse=True) and counts[-1] > 0
+    assert any(x["line"].endswith(".py:" + x["line"].rsplit(":", 1)[-1]) for x in lines), lines
 
 
 def test_compile_time_cold_then_warm_over_one_fresh_cache(tmp_path):

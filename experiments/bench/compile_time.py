@@ -164,6 +164,8 @@ def breakdown(env_name: str, algo: str, preset: str, sets: list[str], total_step
         t = time.perf_counter()
         low.compile()
         programs[name]["compile_s"] = time.perf_counter() - t
+    chunk = jax.vmap(build_trainer(cfg, env).chunk)
+    by_line = equations_by_line(chunk, abstract, hps)
     return {
         "figure": "compile",
         "run": "breakdown",
@@ -176,7 +178,44 @@ def breakdown(env_name: str, algo: str, preset: str, sets: list[str], total_step
         "load_total_s": sum(p.get("load_s", 0.0) for p in programs.values()),
         "compile_total_s": sum(p["compile_s"] for p in programs.values()),
         "programs": programs,
+        "chunk_equations_by_line": by_line,
     }
+
+
+def equations_by_line(fn, *args, top: int = 12) -> list[dict]:
+    """Where a program's trace goes: its jaxpr's equations (nested ones included) counted per
+    source line of this repository or its dependencies that made them, the `top` most first.
+    Tracing time follows equations: each is one Python-level primitive bind, per vmap level.
+    Equations replayed by `envs.traced.traced_once` (the physics, once traced in this process)
+    count as "(no user frame)"."""
+    import collections
+
+    import jax
+    from jax._src import source_info_util
+
+    counts: collections.Counter = collections.Counter()
+
+    def walk(jaxpr):
+        for eqn in jaxpr.eqns:
+            frame = source_info_util.user_frame(eqn.source_info.traceback)
+            where = "(no user frame)"
+            if frame is not None:
+                where = f"{frame.file_name.split('site-packages/')[-1]}:{frame.start_line}"
+            counts[where] += 1
+            for sub in jax.core.subjaxprs(eqn) if hasattr(jax.core, "subjaxprs") else _subjaxprs(eqn):
+                walk(sub)
+
+    walk(jax.make_jaxpr(fn)(*args).jaxpr)
+    return [{"line": k, "equations": v} for k, v in counts.most_common(top)]
+
+
+def _subjaxprs(eqn):
+    for value in eqn.params.values():
+        for v in value if isinstance(value, tuple | list) else (value,):
+            if hasattr(v, "eqns"):
+                yield v
+            elif hasattr(v, "jaxpr") and hasattr(v.jaxpr, "eqns"):
+                yield v.jaxpr
 
 
 def time_to_score(label: str, argv: list[str], out: Path, cache: Path, launcher, timeout, threshold) -> dict:
