@@ -41,7 +41,7 @@ def traced_once(fn: Callable) -> Callable:
     """`fn` (positional array/pytree arguments), traced once per argument structure and shapes."""
     if not _AVAILABLE:
         return fn
-    programs: dict[Any, tuple[Any, list[Any], list[bool], Any]] = {}
+    programs: dict[Any, tuple[Any, list[Any], list[bool], Any] | None] = {}
 
     @functools.wraps(fn)
     def replay(*args):
@@ -50,6 +50,8 @@ def traced_once(fn: Callable) -> Callable:
         key = (in_tree, avals)
         if key not in programs:
             programs[key] = _trace(fn, in_tree, avals)
+        if programs[key] is None:  # this JAX release's internals did not fit: fn as it is
+            return fn(*args)
         jaxpr, consts, used, out_tree = programs[key]
         inputs = [x for x, keep in zip([*consts, *leaves], used, strict=True) if keep]
         return jax.tree.unflatten(out_tree, _core.eval_jaxpr(jaxpr, [], *inputs))
@@ -58,7 +60,8 @@ def traced_once(fn: Callable) -> Callable:
 
 
 def _trace(fn, in_tree, avals):
-    """(jaxpr without dead code, its constants, which of constants + inputs it reads, output tree)."""
+    """(jaxpr without dead code, its constants, which of constants + inputs it reads, output
+    tree), or None where this JAX release's internals do not fit (then `fn` runs as it is)."""
     specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type) for a in avals]
     out_tree = []
 
@@ -67,7 +70,10 @@ def _trace(fn, in_tree, avals):
         out_tree.append(tree)
         return out
 
-    closed = jax.make_jaxpr(flat)(*specs)
-    jaxpr = _pe.convert_constvars_jaxpr(closed.jaxpr)  # constants become leading inputs
-    live, used = _pe.dce_jaxpr(jaxpr, [True] * len(jaxpr.outvars), instantiate=True)
+    closed = jax.make_jaxpr(flat)(*specs)  # fn's own errors (bad shapes) reach the caller
+    try:
+        jaxpr = _pe.convert_constvars_jaxpr(closed.jaxpr)  # constants become leading inputs
+        live, used = _pe.dce_jaxpr(jaxpr, [True] * len(jaxpr.outvars), instantiate=True)
+    except (AttributeError, TypeError, ValueError):  # the internals changed in this JAX release
+        return None
     return live, list(closed.consts), list(used), out_tree[0]
