@@ -164,7 +164,7 @@ def breakdown(env_name: str, algo: str, preset: str, sets: list[str], total_step
         t = time.perf_counter()
         low.compile()
         programs[name]["compile_s"] = time.perf_counter() - t
-    chunk = jax.vmap(build_trainer(cfg, env).chunk)
+    chunk = jax.vmap(trainer.chunk)
     by_line = equations_by_line(chunk, abstract, hps)
     return {
         "figure": "compile",
