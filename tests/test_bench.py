@@ -180,8 +180,9 @@ def test_compile_time_cold_then_warm_over_one_fresh_cache(tmp_path):
         positive(r, "compile_s", "first_chunk_s", "start_to_first_chunk_s", "process_wall_s", "env_steps")
         assert r["env"] == "pendulum_swingup"  # --tiny's task
         assert r["process_wall_s"] >= r["start_to_first_chunk_s"] > 0
-    # targets: the warm start (process start to the first chunk) ≤ 5 s; no cold target for the pendulum
-    assert [r["target_s"] for r in rows] == [None, None, 5.0, 5.0]
+    # targets: on the CPU the whole warm process ≤ 12 s (on a GPU: start to first chunk ≤ 5 s); no
+    # cold target for the pendulum
+    assert [r["target_s"] for r in rows] == [None, None, 12.0, 12.0]
     assert rows[2]["meets_target"] and rows[1]["meets_target"] is None
     assert not Path(meta["cache_dir"]).exists()  # the temporary cache is removed
 

@@ -16,8 +16,10 @@ program cache); the others are warm with both. Each run is one chunk after the w
 - ``process_wall_s``: the whole process, imports, checkpoints and plots included;
 - the cache's size after the run.
 
-Targets (#19): process start to the first chunk ≤ 5 s warm; compile ≤ 20 s cold on cartpole_swingup
-and ≤ 45 s on cheetah_run. The parent never initialises JAX (the child gets the whole card).
+Targets (#19): on a GPU, process start to the first chunk ≤ 5 s warm; compile ≤ 20 s cold on
+cartpole_swingup and ≤ 45 s on cheetah_run; on the 2-core CPU, the whole warm process of the tiny run
+(`--env pendulum_swingup --total-steps 6000 --set eval_every=3000`) ≤ 12 s. The parent never
+initialises JAX (the child gets the whole card).
 ``--tiny`` runs CPU sizes.
 """
 
@@ -37,7 +39,8 @@ from pathlib import Path
 from experiments.bench.common import TINY_RUN, Rows
 
 COLD_TARGETS = {"cartpole_swingup": 20.0, "cheetah_run": 45.0}
-WARM_TARGET = 5.0  # process start to the first chunk
+WARM_TARGET = 5.0  # on a GPU: process start to the first chunk
+CPU_WARM_TARGET = 12.0  # on the 2-core CPU: the whole process of the issue's tiny pendulum run
 TINY_SETS = [f"{k}={v}" for k, v in TINY_RUN.items() if k != "total_steps"] + [
     "actor_hidden=32,32",
     "critic_hidden=32,32",
@@ -77,11 +80,10 @@ def train_once(
     if label == "cold":
         target, measured = COLD_TARGETS.get(summary["env"]), compile_s
     else:
-        target, measured = (
-            (WARM_TARGET, start_to_first)
-            if label.startswith("warm") and label != "warm_xla"
-            else (None, None)
-        )
+        target, measured = None, None
+        if label.startswith("warm") and label != "warm_xla":
+            cpu = summary["device"] == "cpu"
+            target, measured = (CPU_WARM_TARGET, wall) if cpu else (WARM_TARGET, start_to_first)
     return {
         "figure": "compile",
         "run": label,
