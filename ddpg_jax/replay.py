@@ -67,19 +67,21 @@ class Replay(NamedTuple):
     Attributes:
         init: `() -> ReplayState`, all zeros.
         add: `(state, StepBatch) -> state`, one env step of all envs.
-        sample: `(state, key) -> Transition` with leading `[batch_size]`, uniform with replacement
-            over the `size(state)` sampleable transitions.
+        sample: `(state, key, gamma=None) -> Transition` with leading `[batch_size]`, uniform with
+            replacement over the `size(state)` sampleable transitions.
         size: `(state) -> [] int32`, number of sampleable transitions.
-        get: `(state, idx [...] int32) -> Transition [...]`, the transitions at flat indices
-            `idx` in `[0, size)`, oldest first and env-minor: `idx = age_rank * E + env`.
+        get: `(state, idx [...] int32, gamma=None) -> Transition [...]`, the transitions at flat
+            indices `idx` in `[0, size)`, oldest first and env-minor: `idx = age_rank * E + env`.
             `sample` is `get` of uniform indices; `get(state, arange(size))` dumps the buffer.
+            `gamma` ([] float, the agents' traced γ) is ignored if n_step = 1; with n_step > 1 it is
+            required, reward is Σ_{k<m} γ^k r[t+k] and discount carries γ^{m-1} (see `make_replay`).
     """
 
     init: Callable[[], ReplayState]
     add: Callable[[ReplayState, StepBatch], ReplayState]
-    sample: Callable[[ReplayState, jax.Array], Transition]
+    sample: Callable[..., Transition]
     size: Callable[[ReplayState], jax.Array]
-    get: Callable[[ReplayState, jax.Array], Transition]
+    get: Callable[..., Transition]
 
 
 class FlatReplayState(NamedTuple):
@@ -153,7 +155,14 @@ def bytes_per_transition(obs_dim: int, act_dim: int, episode_length: int) -> flo
 
 
 def make_replay(
-    capacity: int, num_envs: int, obs_dim: int, act_dim: int, batch_size: int, episode_length: int
+    capacity: int,
+    num_envs: int,
+    obs_dim: int,
+    act_dim: int,
+    batch_size: int,
+    episode_length: int,
+    *,
+    n_step: int = 1,
 ) -> Replay:
     """The trainer's time-major ring buffer, storing each observation once.
 
@@ -179,6 +188,16 @@ def make_replay(
     Termination takes precedence: a terminated row is stored with discount 0 (whatever `discount`
     says), and a row both truncated and terminated is stored as terminated.
 
+    n-step (n_step = n > 1; no extra storage): the transition of row t sums rows t, …, t+m-1,
+    m <= n, up to and including the first that ended an episode (terminated or truncated) and
+    never past the newest complete row. With d the stored gamma-free discount,
+
+        reward   = Σ_{k<m} γ^k r[t+k]
+        discount = γ^{m-1} · d[t+m-1]     (with n_step > 1, discount carries γ^{m-1}; 0 on termination)
+        next_obs = the 1-step next_obs of row t+m-1 (the exact pre-reset obs if it was truncated)
+
+    so the agents' unchanged target r + γ·discount·Q(s') is Σ_{k<m} γ^k r[t+k] + γ^m·d·Q(s[t+m]).
+
     Args:
         capacity: transitions kept, rounded down to a multiple of num_envs; at least 2·num_envs
             (one row per env is always the partial newest one).
@@ -187,13 +206,15 @@ def make_replay(
         act_dim: A.
         batch_size: B, transitions per `sample`; at most capacity.
         episode_length: L, the env's time limit (sizes the truncation side ring).
+        n_step: n, rewards summed per transition; 1 (the default) is the plain 1-step buffer.
 
     Returns:
         `Replay(init, add, sample, size, get)`; see `Replay`. All are jittable, vmappable over the
         state (and key), and usable inside `lax.scan`. Storage is float32.
 
     Raises:
-        ValueError: on a non-positive size, capacity < 2·num_envs or batch_size > capacity.
+        ValueError: on a non-positive size, capacity < 2·num_envs or batch_size > capacity;
+            `get`/`sample` raise at trace time if n_step > 1 and gamma is None.
     """
     _check_positive(
         capacity=capacity,
@@ -202,6 +223,7 @@ def make_replay(
         act_dim=act_dim,
         batch_size=batch_size,
         episode_length=episode_length,
+        n_step=n_step,
     )
     if capacity < 2 * num_envs:
         raise ValueError(
@@ -271,27 +293,43 @@ def make_replay(
     def size(state: ReplayState) -> jax.Array:
         return state.filled * n_envs
 
-    def get(state: ReplayState, idx: jax.Array) -> Transition:
+    def get(state: ReplayState, idx: jax.Array, gamma: jax.Array | float | None = None) -> Transition:
         idx = jnp.asarray(idx, i32)
         env = idx % n_envs
         oldest = (state.insert - state.filled + rows) % rows
         row = (oldest + idx // n_envs) % rows
-        slot = state.final_slot[row, env]
+        last = row  # n_step == 1 keeps the 1-step ops in their order (bitwise unchanged)
+        if n_step > 1:
+            if gamma is None:
+                raise ValueError(f"n_step={n_step} needs gamma (the agents' discount), got None")
+            g = jnp.asarray(gamma, f32)
+            powers = jnp.stack([g**k for k in range(n_step)])  # [n]  γ^k by multiplication
+            ahead = jnp.arange(n_step, dtype=i32)
+            window = (row[..., None] + ahead) % rows  # [..., n]
+            r, d = state.reward[window, env[..., None]], state.discount[window, env[..., None]]
+            ended = (d == 0) | (state.final_slot[window, env[..., None]] >= 0)
+            # Row k is summed if no earlier row ended and it is complete (age rank <= filled - 1).
+            alive = (jnp.cumsum(ended, -1) - ended == 0) & ((idx // n_envs)[..., None] + ahead < state.filled)
+            m = jnp.sum(alive, -1)  # >= 1 for idx in [0, size)
+            last = (row + m - 1) % rows
+            reward = jnp.sum(jnp.where(alive, powers * r, 0.0), -1)
+            discount = powers[m - 1] * state.discount[last, env]
+        slot = state.final_slot[last, env]
         next_obs = jnp.where(
             (slot >= 0)[..., None],
             state.final_obs[jnp.maximum(slot, 0), env],
-            state.obs[(row + 1) % rows, env],
+            state.obs[(last + 1) % rows, env],
         )
         return Transition(
             obs=state.obs[row, env],
             action=state.action[row, env],
-            reward=state.reward[row, env],
-            discount=state.discount[row, env],
+            reward=state.reward[row, env] if n_step == 1 else reward,
+            discount=state.discount[row, env] if n_step == 1 else discount,
             next_obs=next_obs,
         )
 
-    def sample(state: ReplayState, key: jax.Array) -> Transition:
-        return get(state, jax.random.randint(key, (batch_size,), 0, size(state), dtype=i32))
+    def sample(state: ReplayState, key: jax.Array, gamma: jax.Array | float | None = None) -> Transition:
+        return get(state, jax.random.randint(key, (batch_size,), 0, size(state), dtype=i32), gamma)
 
     return Replay(init=init, add=add, sample=sample, size=size, get=get)
 

@@ -272,6 +272,186 @@ def test_bytes_per_transition():
     assert nbytes / 4000 == pytest.approx(bytes_per_transition(17, 6, 1000), rel=0.01)
 
 
+# ---- n-step ----
+# make_replay(24, E, ..., n_step=3) after 7 adds: R=8, filled=7, oldest row 0, so idx = 3·g + e and the
+# newest complete row is g=6. Env 1 terminates at g=3; envs 0 and 2 truncate at g=4 (L=5). γ = 0.5, so
+# every sum below is exact in float32; r(g, e) = 100·g + e.
+
+
+def _nstep_cells(cells, n_fill=7, n_step=3, gamma=0.5):
+    """get() of the (g, e) cells after n_fill adds (oldest row 0 for n_fill <= 7; wrapped for n_fill > 8)."""
+    replay = make_replay(ROWS * E, E, O, A, batch_size=8, episode_length=L, n_step=n_step)
+    state = fill(replay, simulate(E, O, A, n_fill, L, _term)[0])
+    oldest_g = n_fill - min(n_fill, ROWS - 1)
+    idx = jnp.asarray([(g - oldest_g) * E + e for g, e in cells])
+    out = jax.tree.map(np.asarray, jax.jit(replay.get)(state, idx, gamma))
+    np.testing.assert_array_equal(np.abs(out.obs[:, 0]), [10 * g + e for g, e in cells])  # row t's own obs
+    np.testing.assert_array_equal(out.action[:, 0], [10 * g + e + 0.5 for g, e in cells])
+    return out
+
+
+def test_n_step_window_with_termination():
+    # (1, 1): rows 1, 2, 3, row 3 terminates: 101 + 0.5·201 + 0.25·301 = 276.75, discount 0.25·0.
+    # (2, 1): stops at the terminated row 3 (m=2, row 4 is the next episode): 201 + 0.5·301 = 351.5.
+    # (3, 1): m=1, the 1-step transition. next_obs: row 3's, the reset obs -(10·4 + 1) = -41.
+    out = _nstep_cells([(1, 1), (2, 1), (3, 1)])
+    np.testing.assert_array_equal(out.reward, [276.75, 351.5, 301.0])
+    np.testing.assert_array_equal(out.discount, [0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(out.next_obs, np.stack([_vec(-41, O)] * 3))
+
+
+def test_n_step_window_with_truncation():
+    # (3, 0): rows 3, 4 (truncated at 4, m=2): 300 + 0.5·400 = 500, discount γ^1 = 0.5, next_obs the
+    # pre-reset obs +50 (the obs slot of row 5 holds the reset obs -50).
+    # (2, 2): rows 2, 3, 4 (m=3): 202 + 0.5·302 + 0.25·402 = 453.5, discount γ^2 = 0.25, next_obs +52.
+    out = _nstep_cells([(3, 0), (2, 2)])
+    np.testing.assert_array_equal(out.reward, [500.0, 453.5])
+    np.testing.assert_array_equal(out.discount, [0.5, 0.25])
+    np.testing.assert_array_equal(out.next_obs, np.stack([_vec(50, O), _vec(52, O)]))
+
+
+def test_n_step_window_cut_by_newest_complete_row():
+    # Unwrapped, newest complete g=6: (5, 0): rows 5, 6: 500 + 0.5·600 = 800, discount 0.5, next_obs
+    # the partial row 7's obs slot, +70. (6, 2): m=1: 602, discount 1, next_obs +72.
+    out = _nstep_cells([(5, 0), (6, 2)])
+    np.testing.assert_array_equal(out.reward, [800.0, 602.0])
+    np.testing.assert_array_equal(out.discount, [0.5, 1.0])
+    np.testing.assert_array_equal(out.next_obs, np.stack([_vec(70, O), _vec(72, O)]))
+    # Wrapped (10 adds, insert row 2, newest complete g=9): (9, 1)'s window would run into the partial
+    # row (g=10) and the oldest (g=3, a termination): m=1, 901, discount 1, next_obs +101.
+    # (7, 1): rows 7, 8 (env 1 truncates at g=8, 5 steps after its g=3 reset): 701 + 400.5 = 1101.5.
+    out = _nstep_cells([(9, 1), (7, 1)], n_fill=10, n_step=5)
+    np.testing.assert_array_equal(out.reward, [901.0, 1101.5])
+    np.testing.assert_array_equal(out.discount, [1.0, 0.5])
+    np.testing.assert_array_equal(out.next_obs, np.stack([_vec(101, O), _vec(91, O)]))
+
+
+def test_n_step_window_without_episode_end():
+    # (1, 2): rows 1, 2, 3: 102 + 0.5·202 + 0.25·302 = 278.5, discount γ^2·1 = 0.25, next_obs obs[4] = +42.
+    # (0, 0): 0 + 0.5·100 + 0.25·200 = 100, next_obs +30. Wrapped (10 adds, oldest g=3 in ring row 3),
+    # γ=0.25: (6, 0) sums g=6, 7, 8 in ring rows 6, 7, 0 (env 0 truncates at g=9):
+    # 600 + 0.25·700 + 0.0625·800 = 825, discount γ^2 = 0.0625, next_obs obs of g=9, +90.
+    out = _nstep_cells([(1, 2), (0, 0)])
+    np.testing.assert_array_equal(out.reward, [278.5, 100.0])
+    np.testing.assert_array_equal(out.discount, [0.25, 0.25])
+    np.testing.assert_array_equal(out.next_obs, np.stack([_vec(42, O), _vec(30, O)]))
+    out = _nstep_cells([(6, 0)], n_fill=10, gamma=0.25)
+    np.testing.assert_array_equal(out.reward, [825.0])
+    np.testing.assert_array_equal(out.discount, [0.0625])
+    np.testing.assert_array_equal(out.next_obs, [_vec(90, O)])
+
+
+def nstep_reference(steps, ref, keep, n, gamma, newest):
+    """Naive n-step transitions of cells `keep`: walk forward, stop after an end or at row `newest`."""
+    ended = np.asarray(steps.terminated) | np.asarray(steps.truncated)
+    out, lengths = [], []
+    for g, e in keep:
+        reward, m = 0.0, 0
+        while m < n and g + m <= newest:
+            reward += gamma**m * float(ref[(g + m, e)].reward)
+            m += 1
+            if ended[g + m - 1, e]:
+                break
+        last = ref[(g + m - 1, e)]
+        out.append(
+            (
+                ref[(g, e)].obs,
+                ref[(g, e)].action,
+                reward,
+                gamma ** (m - 1) * float(last.discount),
+                last.next_obs,
+            )
+        )
+        lengths.append(m)
+    return Transition(*(np.stack(x) for x in zip(*out, strict=True))), np.asarray(lengths)
+
+
+@pytest.mark.parametrize("n_step", [2, 3, 5])
+def test_n_step_matches_naive_reference(n_step):
+    num_envs, obs_dim, act_dim, rows, ep_len, steps_n = 4, 3, 2, 16, 6, 100
+    rng = np.random.default_rng(n_step)
+    term_table = rng.random((steps_n, num_envs)) < 0.15
+    replay = make_replay(
+        rows * num_envs, num_envs, obs_dim, act_dim, batch_size=64, episode_length=ep_len, n_step=n_step
+    )
+    steps, ref = simulate(num_envs, obs_dim, act_dim, steps_n, ep_len, lambda g, e: term_table[g, e])
+    state = fill(replay, steps)  # 100 adds through 16 rows: wrapped, insert row 100 mod 16 = 4
+    keep = [(g, e) for g in range(steps_n - (rows - 1), steps_n) for e in range(num_envs)]
+    traces = []
+    get = jax.jit(lambda s, i, gamma: (traces.append(1), replay.get(s, i, gamma))[1])
+    for gamma in (0.9, 0.37):
+        dump = jax.tree.map(np.asarray, get(state, jnp.arange(int(replay.size(state))), gamma))
+        want, lengths = nstep_reference(steps, ref, keep, n_step, gamma, newest=steps_n - 1)
+        assert set(lengths.tolist()) == set(range(1, n_step + 1))  # every window length occurs
+        for field in ("obs", "action", "next_obs"):
+            np.testing.assert_array_equal(getattr(dump, field), getattr(want, field))
+        np.testing.assert_allclose(dump.reward, want.reward, rtol=1e-6)
+        np.testing.assert_allclose(dump.discount, want.discount, rtol=1e-6)
+        # Sampled transitions are dump rows: obs value ±(10g + e) names the cell.
+        keys = jax.random.split(jax.random.key(1), 8)
+        sampled = jax.jit(jax.vmap(replay.sample, (None, 0, None)))(state, keys, gamma)
+        cell = np.abs(np.asarray(sampled.obs[..., 0])).astype(np.int64).ravel()
+        at = (cell // 10 - keep[0][0]) * num_envs + cell % 10
+        for got, full in zip(sampled, dump, strict=True):
+            np.testing.assert_allclose(
+                np.asarray(got).reshape(at.size, -1), full[at].reshape(at.size, -1), rtol=1e-6
+            )
+    assert len(traces) == 1  # gamma is traced: a new γ does not recompile
+    # Windows ended by a termination, by a truncation, and cut by the newest row all occur.
+    last = [(g + m - 1, e) for (g, e), m in zip(keep, lengths, strict=True)]
+    trunc = np.asarray(steps.truncated)
+    assert any(term_table[c] for c in last) and any(trunc[c] for c in last)
+    cut = [c[0] == steps_n - 1 and not (term_table[c] or trunc[c]) for c in last]
+    assert any(k and m < n_step for k, m in zip(cut, lengths, strict=True))
+
+
+def test_n_step_one_is_bitwise_the_one_step_buffer():
+    rng = np.random.default_rng(0)
+    term_table = rng.random((30, E)) < 0.15
+    steps, ref = simulate(E, O, A, 30, L, lambda g, e: term_table[g, e])
+    plain = make_replay(ROWS * E, E, O, A, batch_size=16, episode_length=L)
+    one = make_replay(ROWS * E, E, O, A, batch_size=16, episode_length=L, n_step=1)
+    state = fill(plain, steps)
+    idx, key = jnp.arange(int(plain.size(state))), jax.random.key(4)
+    want_get, want_sample = plain.get(state, idx), jax.jit(plain.sample)(state, key)
+    keep = [(g, e) for g in range(30 - (ROWS - 1), 30) for e in range(E)]
+    assert as_tuples(want_get) == ref_tuples(ref, keep)  # exact 1-step contents
+    for gamma in (None, 0.9, jnp.float32(0.5)):
+        jax.tree.map(np.testing.assert_array_equal, one.get(state, idx, gamma), want_get)
+        jax.tree.map(np.testing.assert_array_equal, jax.jit(one.sample)(state, key, gamma), want_sample)
+    # gamma adds no ops: the traced program is the plain buffer's.
+    jaxpr = str(jax.make_jaxpr(lambda s, k: one.sample(s, k, 0.9))(state, key))
+    assert jaxpr == str(jax.make_jaxpr(plain.sample)(state, key))
+
+
+def test_n_step_validation_and_vmap():
+    kwargs = dict(capacity=24, num_envs=3, obs_dim=O, act_dim=A, batch_size=4, episode_length=L)
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match=f"^n_step={bad!r} must be a positive int$"):
+            make_replay(**kwargs, n_step=bad)
+    replay = make_replay(**kwargs, n_step=3)
+    state = replay.init()
+    with pytest.raises(ValueError, match="^n_step=3 needs gamma \\(the agents' discount\\), got None$"):
+        replay.get(state, jnp.arange(3))
+    with pytest.raises(ValueError, match="^n_step=3 needs gamma"):
+        jax.jit(replay.sample)(state, jax.random.key(0))
+    assert replay.init().obs.nbytes == make_replay(**kwargs).init().obs.nbytes  # no new storage
+    assert jax.tree.map(jnp.shape, state) == jax.tree.map(jnp.shape, make_replay(**kwargs).init())
+    # vmap over two buffers and two γ inside a scan-filled state equals each solo buffer.
+    steps_a, _ = simulate(E, O, A, 19, L, _term)
+    steps_b, _ = simulate(E, O, A, 19, 3, lambda g, e: (g + e) % 5 == 0)
+    both_steps = jax.tree.map(lambda a, b: jnp.stack([a, b], axis=1), steps_a, steps_b)
+    init = jax.vmap(lambda _: replay.init())(jnp.arange(2))
+    both = jax.jit(
+        lambda s: jax.lax.scan(lambda st, b: (jax.vmap(replay.add)(st, b), None), s, both_steps)[0]
+    )(init)
+    gammas, idx = jnp.asarray([0.5, 0.9]), jnp.arange(21)
+    out = jax.jit(jax.vmap(replay.get, (0, None, 0)))(both, idx, gammas)
+    for i, steps in enumerate((steps_a, steps_b)):
+        solo = replay.get(scan_fill(replay, steps), idx, float(gammas[i]))
+        jax.tree.map(lambda x, y, i=i: np.testing.assert_allclose(x[i], y, rtol=1e-6), out, solo)
+
+
 # ---- flat replay ----
 
 
