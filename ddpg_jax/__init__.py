@@ -5,6 +5,7 @@ The library surface (what the README's "For JAX programmers" shows):
     from ddpg_jax import Config, HParams, make_preset, make_train   # a run as one pure function
     from ddpg_jax import ddpg, naf, agents                          # the update kernels, as values
     from ddpg_jax import make_replay, make_flat_replay, make_noise  # device replay and noise
+    from ddpg_jax import normalizer                                 # running observation statistics
     from ddpg_jax import ilqg, dynamics                             # iLQR/MPC, fitted dynamics
     from ddpg_jax import load_policy                                # a trained policy, no env needed
     ddpg_jax.configure_xla()                                        # CPU: the CLI's bitwise programs
@@ -12,7 +13,7 @@ The library surface (what the README's "For JAX programmers" shows):
 Everything else is importable from its module (`docs/architecture.md` lists them).
 """
 
-from ddpg_jax import agents, dynamics, ilqg
+from ddpg_jax import agents, dynamics, ilqg, normalizer
 from ddpg_jax.agents import ddpg, naf
 from ddpg_jax.agents.ddpg import DDPGConfig
 from ddpg_jax.agents.naf import NAFConfig
@@ -54,6 +55,7 @@ __all__ = [
     "make_replay",
     "make_train",
     "naf",
+    "normalizer",
     "run_updates",
     "validate",
 ]

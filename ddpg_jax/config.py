@@ -87,6 +87,25 @@ class Config:
     """Checkpoints kept on disk."""
     episode_length: int = 0
     """Override the task's episode length (0: the task's own)."""
+    n_step: int = 1
+    """n-step returns sampled from the replay (exact at episode ends; `replay.make_replay`)."""
+    obs_norm: bool = False
+    """Normalise observations by running statistics of the collected ones (`agents.normalized`)."""
+    distributional: bool = False
+    """DDPG/TD3: a C51 critic over `num_atoms` atoms on [v_min, v_max] (`agents.distributional`)."""
+    num_atoms: int = 101
+    """Atoms of the distributional critic's support."""
+    v_min: float = -10.0
+    """Smallest atom of the distributional critic's support."""
+    v_max: float = 10.0
+    """Largest atom of the distributional critic's support."""
+    noise_sigma_min: float = 0.0
+    """With noise_sigma_max > 0: per-env exploration scales σ_e ~ U[min, max], drawn at each reset,
+    in place of `HParams.noise_sigma` (FastTD3)."""
+    noise_sigma_max: float = 0.0
+    """0: one scale for all envs (`HParams.noise_sigma`); see noise_sigma_min."""
+    bf16: bool = False
+    """DDPG/TD3: the networks' matrix products on bfloat16 inputs with float32 accumulation."""
 
     def __post_init__(self) -> None:
         _check_choices(self, algo=ALGOS, norm=NORMS, noise=NOISES)
@@ -105,6 +124,11 @@ class Config:
     def num_chunks(self) -> int:
         learn_iters = max(0, math.ceil(self.total_steps / self.num_envs) - self.warmup_iterations)
         return max(1, math.ceil(learn_iters / self.steps_per_chunk))
+
+    @property
+    def noise_sigma_range(self) -> tuple[float, float] | None:
+        """(noise_sigma_min, noise_sigma_max) when per-env scales are on, else None."""
+        return (self.noise_sigma_min, self.noise_sigma_max) if self.noise_sigma_max > 0 else None
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -230,6 +254,7 @@ def validate(cfg: Config, hp: HParams) -> None:
         "policy_delay",
         "checkpoint_every",
         "keep_checkpoints",
+        "n_step",
     ):
         value = getattr(cfg, name)
         if value < 1:
@@ -251,6 +276,20 @@ def validate(cfg: Config, hp: HParams) -> None:
     if cfg.warmup_steps < cfg.batch_size and cfg.warmup_steps < cfg.total_steps:
         # Sampling before `batch_size` transitions exist would repeat a handful of transitions.
         raise ConfigError(f"warmup_steps={cfg.warmup_steps} must be >= batch_size={cfg.batch_size}")
+    if cfg.distributional and cfg.algo == "naf":
+        raise ConfigError("distributional applies to ddpg and td3 (NAF's Q is quadratic in the action)")
+    if cfg.distributional and (cfg.num_atoms < 2 or not cfg.v_min < cfg.v_max):
+        raise ConfigError(f"num_atoms={cfg.num_atoms} must be >= 2 and v_min={cfg.v_min} < v_max={cfg.v_max}")
+    if cfg.bf16 and cfg.algo == "naf":
+        raise ConfigError("bf16 applies to ddpg and td3")
+    if cfg.noise_sigma_max > 0 and not 0 <= cfg.noise_sigma_min <= cfg.noise_sigma_max:
+        raise ConfigError(
+            f"noise_sigma_min={cfg.noise_sigma_min} must be in [0, noise_sigma_max={cfg.noise_sigma_max}]"
+        )
+    if cfg.noise_sigma_max > 0 and cfg.noise == "none":
+        raise ConfigError("noise_sigma_min/max need noise=gaussian or ou")
+    if cfg.noise_sigma_max < 0 or (cfg.noise_sigma_min != 0 and cfg.noise_sigma_max == 0):
+        raise ConfigError("noise_sigma_max must be > 0 to use noise_sigma_min (0: off)")
     values = {k: np.asarray(v) for k, v in hp._asdict().items()}
     for k, v in values.items():
         if not np.all(np.isfinite(v)):

@@ -23,6 +23,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from ddpg_jax import normalizer
+
 FINAL_INIT = 3e-3
 
 
@@ -37,10 +39,14 @@ def fan_in_uniform(scale: float | None = None):
 
 
 class Dense(nn.Module):
-    """Dense layer with the paper's uniform initialisation of kernel and bias."""
+    """Dense layer with the paper's uniform initialisation of kernel and bias.
+
+    `bf16`: the product runs on bfloat16 inputs and kernel with float32 accumulation and output
+    (parameters, bias and everything after stay float32)."""
 
     features: int
     final: bool = False
+    bf16: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -48,6 +54,9 @@ class Dense(nn.Module):
         scale = FINAL_INIT if self.final else 1.0 / float(fan_in) ** 0.5
         kernel = self.param("kernel", fan_in_uniform(scale), (fan_in, self.features))
         bias = self.param("bias", fan_in_uniform(scale), (self.features,))
+        if self.bf16:
+            bf = jnp.bfloat16
+            return jnp.dot(x.astype(bf), kernel.astype(bf), preferred_element_type=jnp.float32) + bias
         return x @ kernel + bias
 
 
@@ -60,7 +69,9 @@ def make_norm(kind: str, train: bool, name: str) -> nn.Module | None:
     return None
 
 
-def mlp(x: jax.Array, features: int, hidden: Sequence[int], norm: str, train: bool) -> jax.Array:
+def mlp(
+    x: jax.Array, features: int, hidden: Sequence[int], norm: str, train: bool, bf16: bool = False
+) -> jax.Array:
     """The tower shared by the actor and NAF's heads, built inside the calling module's scope:
     [batch norm on the input] → (Dense → norm → ReLU) per hidden width → Dense(features), the last
     layer with the paper's U[-3e-3, 3e-3] initialisation. Submodules are named `bn_in`, `dense_i`,
@@ -68,12 +79,12 @@ def mlp(x: jax.Array, features: int, hidden: Sequence[int], norm: str, train: bo
     if norm == "batch":
         x = make_norm("batch", train, "bn_in")(x)
     for i, width in enumerate(hidden):
-        x = Dense(width, name=f"dense_{i}")(x)
+        x = Dense(width, bf16=bf16, name=f"dense_{i}")(x)
         layer_norm = make_norm(norm, train, f"norm_{i}")
         if layer_norm is not None:
             x = layer_norm(x)
         x = nn.relu(x)
-    return Dense(features, final=True, name="out")(x)
+    return Dense(features, final=True, bf16=bf16, name="out")(x)
 
 
 class MLP(nn.Module):
@@ -82,26 +93,39 @@ class MLP(nn.Module):
     features: int
     hidden: tuple[int, ...] = (200, 200)
     norm: str = "batch"
+    bf16: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array, train: bool = False) -> jax.Array:
-        return mlp(obs, self.features, self.hidden, self.norm, train)
+        return mlp(obs, self.features, self.hidden, self.norm, train, self.bf16)
 
 
 class Actor(nn.Module):
-    """μ(s) = tanh(mlp(s)) ∈ [-1, 1]^A.  obs: [..., O] -> action [..., A]."""
+    """μ(s) = tanh(mlp(s)) ∈ [-1, 1]^A.  obs: [..., O] -> action [..., A].
+
+    With `obs_norm`, the observation is first normalised by running statistics read from the
+    variable collection "obs_norm" ({"mean": [O], "var": [O]}; `normalizer.normalize`): how a
+    policy trained with `Config.obs_norm` is exported (`agents.normalized`)."""
 
     act_dim: int
     hidden: tuple[int, ...] = (400, 300)
     norm: str = "batch"
+    bf16: bool = False
+    obs_norm: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array, train: bool = False) -> jax.Array:
-        return jnp.tanh(mlp(obs, self.act_dim, self.hidden, self.norm, train))
+        if self.obs_norm:
+            size = (obs.shape[-1],)
+            mean = self.variable("obs_norm", "mean", jnp.zeros, size).value
+            var = self.variable("obs_norm", "var", jnp.ones, size).value
+            obs = normalizer.normalize(normalizer.RunningStats(mean, var, jnp.ones(())), obs)
+        return jnp.tanh(mlp(obs, self.act_dim, self.hidden, self.norm, train, self.bf16))
 
 
 class Critic(nn.Module):
-    """Q(s, a).  obs: [..., O], action: [..., A] -> [...].
+    """Q(s, a).  obs: [..., O], action: [..., A] -> [...], or logits [..., atoms] when `atoms` > 0
+    (a distributional critic over a fixed support, `agents.distributional`).
 
     The action joins at the second hidden layer; with `norm="batch"` only the layers before it are
     batch-normalised (the state input and the first hidden layer), as in the paper.
@@ -109,24 +133,27 @@ class Critic(nn.Module):
 
     hidden: tuple[int, ...] = (400, 300)
     norm: str = "batch"
+    atoms: int = 0
+    bf16: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array, train: bool = False) -> jax.Array:
         x = obs
         if self.norm == "batch":
             x = make_norm("batch", train, "bn_in")(x)
-        x = Dense(self.hidden[0], name="dense_0")(x)
+        x = Dense(self.hidden[0], bf16=self.bf16, name="dense_0")(x)
         norm = make_norm(self.norm, train, "norm_0")
         if norm is not None:
             x = norm(x)
         x = nn.relu(x)
         x = jnp.concatenate([x, action], axis=-1)
         for i, width in enumerate(self.hidden[1:], start=1):
-            x = Dense(width, name=f"dense_{i}")(x)
+            x = Dense(width, bf16=self.bf16, name=f"dense_{i}")(x)
             if self.norm == "layer":
                 x = nn.LayerNorm(name=f"norm_{i}")(x)
             x = nn.relu(x)
-        return Dense(1, final=True, name="out")(x)[..., 0]
+        out = Dense(max(self.atoms, 1), final=True, bf16=self.bf16, name="out")(x)
+        return out if self.atoms else out[..., 0]
 
 
 def apply_train(module: nn.Module, variables: dict, *args: jax.Array) -> tuple[Any, dict]:

@@ -7,7 +7,11 @@ factory. In the trainer, per env step:
     eps, noise_state = noise.sample(noise_state, noise_key, NoiseParams(hp.sigma, hp.theta))
     action = clip(policy(obs) + eps, -1, 1)
     ... env.step ...
-    noise_state = noise.reset(noise_state, terminated | truncated)   # fresh process per episode
+    noise_state = noise.reset(noise_state, terminated | truncated, key)   # fresh process per episode
+
+With `sigma_range=(lo, hi)` every env has its own scale σ_e ~ U[lo, hi], drawn at `init` and again
+whenever its episode ends, which replaces `params.sigma` (FastTD3's per-env exploration, Seo et al.
+2025): `init` and `reset` then need a key.
 """
 
 from __future__ import annotations
@@ -33,20 +37,22 @@ class NoiseState(NamedTuple):
     """Per-env process state (all zeros for the stateless kinds)."""
 
     x: jax.Array  # [E, A]
+    scale: jax.Array | None = None  # [E] per-env σ with `sigma_range`; None: params.sigma for all
 
 
 class Noise(NamedTuple):
     """Pure functions of one noise process.
 
     Attributes:
-        init: `num_envs -> NoiseState`, zeros `[E, A]`.
+        init: `(num_envs, key=None) -> NoiseState`, zeros `[E, A]` (and scales drawn with `key`).
         sample: `(state, key, NoiseParams) -> (noise [E, A], new state)`.
-        reset: `(state, done [E] bool) -> state` with the `done` envs' process zeroed.
+        reset: `(state, done [E] bool, key=None) -> state` with the `done` envs' process zeroed
+            (and their scales drawn again with `key`).
     """
 
-    init: Callable[[int], NoiseState]
+    init: Callable[..., NoiseState]
     sample: Callable[[NoiseState, jax.Array, NoiseParams], tuple[jax.Array, NoiseState]]
-    reset: Callable[[NoiseState, jax.Array], NoiseState]
+    reset: Callable[..., NoiseState]
 
 
 def noise_params(sigma: float = 0.2, theta: float = 0.15) -> NoiseParams:
@@ -59,28 +65,48 @@ def _check_act_dim(act_dim: int) -> None:
         raise ValueError(f"act_dim={act_dim!r} must be a positive int")
 
 
-def _make(act_dim: int, step: Callable[[NoiseState, jax.Array, NoiseParams], jax.Array], stateful: bool):
+def _make(
+    act_dim: int,
+    step: Callable[[NoiseState, jax.Array, NoiseParams], jax.Array],
+    stateful: bool,
+    sigma_range: tuple[float, float] | None = None,
+):
     _check_act_dim(act_dim)
+    if sigma_range is not None and not (0 <= sigma_range[0] <= sigma_range[1]):
+        raise ValueError(f"sigma_range={sigma_range!r} must be (lo, hi) with 0 <= lo <= hi")
 
-    def init(num_envs: int) -> NoiseState:
+    def draw(key: jax.Array | None, num_envs: int) -> jax.Array:
+        if key is None:
+            raise ValueError("noise with sigma_range needs a key at init and reset")
+        return jax.random.uniform(key, (num_envs,), jnp.float32, *sigma_range)
+
+    def init(num_envs: int, key: jax.Array | None = None) -> NoiseState:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs <= 0:
             raise ValueError(f"num_envs={num_envs!r} must be a positive int")
-        return NoiseState(x=jnp.zeros((num_envs, act_dim), jnp.float32))
+        scale = None if sigma_range is None else draw(key, num_envs)
+        return NoiseState(x=jnp.zeros((num_envs, act_dim), jnp.float32), scale=scale)
 
     def sample(state: NoiseState, key: jax.Array, params: NoiseParams) -> tuple[jax.Array, NoiseState]:
+        if state.scale is not None:
+            params = params._replace(sigma=state.scale[:, None])
         noise = step(state, key, params)
-        return noise, (NoiseState(x=noise) if stateful else state)
+        return noise, (state._replace(x=noise) if stateful else state)
 
-    def reset(state: NoiseState, done: jax.Array) -> NoiseState:
+    def reset(state: NoiseState, done: jax.Array, key: jax.Array | None = None) -> NoiseState:
         done = jnp.asarray(done, bool)
         if done.shape != state.x.shape[:1]:
             raise ValueError(f"done has shape {done.shape}, expected {state.x.shape[:1]}")
-        return NoiseState(x=jnp.where(done[:, None], jnp.zeros_like(state.x), state.x))
+        x = jnp.where(done[:, None], jnp.zeros_like(state.x), state.x)
+        if state.scale is None:
+            return NoiseState(x=x)
+        return NoiseState(x=x, scale=jnp.where(done, draw(key, done.shape[0]), state.scale))
 
     return Noise(init=init, sample=sample, reset=reset)
 
 
-def ornstein_uhlenbeck(act_dim: int, dt: float = 1.0) -> Noise:
+def ornstein_uhlenbeck(
+    act_dim: int, dt: float = 1.0, sigma_range: tuple[float, float] | None = None
+) -> Noise:
     """Ornstein-Uhlenbeck noise, Euler-Maruyama discretised, mean μ = 0 (Lillicrap et al. 2015 §7).
 
         x' = x + θ(μ − x)·dt + σ·√dt·ε,   ε ~ N(0, I)
@@ -93,6 +119,7 @@ def ornstein_uhlenbeck(act_dim: int, dt: float = 1.0) -> Noise:
     Args:
         act_dim: A.
         dt: static time step of the discretisation (the paper's process uses 1 per env step).
+        sigma_range: (lo, hi): per-env σ_e ~ U[lo, hi] in place of `params.sigma` (module docstring).
 
     Returns:
         `Noise(init, sample, reset)`; `sample` reads `params.sigma` and `params.theta`.
@@ -107,14 +134,15 @@ def ornstein_uhlenbeck(act_dim: int, dt: float = 1.0) -> Noise:
         sigma, theta = (jnp.asarray(p, x.dtype) for p in params)
         return x - theta * x * dt + sigma * sqrt_dt * eps
 
-    return _make(act_dim, step, stateful=True)
+    return _make(act_dim, step, stateful=True, sigma_range=sigma_range)
 
 
-def gaussian(act_dim: int) -> Noise:
+def gaussian(act_dim: int, sigma_range: tuple[float, float] | None = None) -> Noise:
     """Uncorrelated Gaussian noise σ·ε, ε ~ N(0, I), as in TD3 (Fujimoto et al. 2018 §6). Stateless.
 
     Args:
         act_dim: A.
+        sigma_range: (lo, hi): per-env σ_e ~ U[lo, hi] in place of `params.sigma` (module docstring).
 
     Returns:
         `Noise(init, sample, reset)`; `sample` reads `params.sigma` only and returns the state unchanged.
@@ -124,7 +152,7 @@ def gaussian(act_dim: int) -> Noise:
         eps = jax.random.normal(key, state.x.shape, state.x.dtype)
         return jnp.asarray(params.sigma, state.x.dtype) * eps
 
-    return _make(act_dim, step, stateful=False)
+    return _make(act_dim, step, stateful=False, sigma_range=sigma_range)
 
 
 def zero(act_dim: int) -> Noise:
@@ -132,16 +160,22 @@ def zero(act_dim: int) -> Noise:
     return _make(act_dim, lambda state, key, params: jnp.zeros_like(state.x), stateful=False)
 
 
-def make_noise(kind: str, act_dim: int, *, dt: float = 1.0) -> Noise:
-    """The noise process named `kind`: "ou" (`ornstein_uhlenbeck`), "gaussian" or "none" (`zero`).
+def make_noise(
+    kind: str, act_dim: int, *, dt: float = 1.0, sigma_range: tuple[float, float] | None = None
+) -> Noise:
+    """The noise process named `kind`: "ou" (`ornstein_uhlenbeck`), "gaussian" or "none" (`zero`);
+    `sigma_range=(lo, hi)`: per-env scales σ_e ~ U[lo, hi] redrawn at each episode's end.
 
     Raises:
-        ValueError: for any other kind, a non-positive act_dim, or a bad dt.
+        ValueError: for any other kind, a non-positive act_dim, a bad dt or sigma_range, or a
+            sigma_range with "none".
     """
     if kind == "ou":
-        return ornstein_uhlenbeck(act_dim, dt=dt)
+        return ornstein_uhlenbeck(act_dim, dt=dt, sigma_range=sigma_range)
     if kind == "gaussian":
-        return gaussian(act_dim)
+        return gaussian(act_dim, sigma_range=sigma_range)
+    if kind == "none" and sigma_range is not None:
+        raise ValueError("sigma_range needs a noise with a scale (ou or gaussian), not 'none'")
     if kind == "none":
         return zero(act_dim)
     raise ValueError(f"unknown noise kind {kind!r}; expected one of {', '.join(map(repr, KINDS))}")

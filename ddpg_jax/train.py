@@ -39,6 +39,7 @@ RUN_AXIS = "runs"
 """Name of the run axis: the host vmaps runs with `axis_name=RUN_AXIS` (the mesh axis is named so
 too), which lets a plug-in take a `lax.cond` branch once for all runs (`model_based.branch`)."""
 PLUGIN_STREAM = 0x504C  # fold_in constant naming the plug-in's key stream at init ("PL")
+NOISE_STREAM = 0x4E53  # fold_in constant of the per-env noise scales' draws ("NS"), when on
 
 
 class TrainState(NamedTuple):
@@ -105,12 +106,13 @@ def make_train(
     Args:
       cfg: static configuration (validated by the caller with `config.validate`).
       env: an `envs.Env` (its `episode_length` should already match `cfg.episode_length`).
-      agent: the algorithm (`types.Agent`); default the registry's for `cfg.algo`.
+      agent: the algorithm (`types.Agent`); default `agents.for_config(cfg)`: the registry's for
+        `cfg.algo`, with observation normalisation when `cfg.obs_norm`.
       plugin: hooks that extend the loop (`Plugin`), e.g. `model_based.make_plugin`; None: none.
       updates: False switches gradient updates off (collection-only, for benchmarks).
     """
     spec = env.spec
-    agent = agents.get(cfg.algo) if agent is None else agent
+    agent = agents.for_config(cfg) if agent is None else agent
     agent_cfg = agent.configure(cfg)
     num_envs, act_dim = cfg.num_envs, spec.act_dim
     replay = make_replay(
@@ -120,8 +122,9 @@ def make_train(
         act_dim=act_dim,
         batch_size=cfg.batch_size,
         episode_length=episode_length(cfg, env),
+        n_step=cfg.n_step,
     )
-    noise = make_noise(cfg.noise, act_dim)
+    noise = make_noise(cfg.noise, act_dim, sigma_range=cfg.noise_sigma_range)
     reset_envs, step_envs = envs.batched(env)  # one flat env axis under the host's run vmap
     # Keys split per iteration: the plug-in's comes last and only when there is one, so the plain
     # loop's streams do not depend on plug-ins existing.
@@ -133,7 +136,7 @@ def make_train(
             agent=agent.init(agent_key, spec, agent_cfg, hp),
             replay=replay.init(),
             env=reset_envs(jax.random.split(env_key, num_envs)),
-            noise=noise.init(num_envs),
+            noise=noise.init(num_envs, jax.random.fold_in(key, NOISE_STREAM)),
             key=train_key,
             eval_key=eval_key,
             iteration=jnp.zeros((), jnp.int32),
@@ -143,14 +146,22 @@ def make_train(
             state = state._replace(ext=plugin.init(jax.random.fold_in(key, PLUGIN_STREAM), hp))
         return state
 
-    def collect(state: TrainState, action: jax.Array, noise_state: Any) -> tuple[TrainState, Metrics]:
-        """Step all envs with `action` [E, A], insert into replay, track finished episodes."""
+    def observe(state: TrainState) -> TrainState:
+        """The agent sees the observations about to be acted on (`Agent.observe`), if it looks."""
+        if agent.observe is None:
+            return state
+        return state._replace(agent=agent.observe(state.agent, state.env.obs))
+
+    def collect(state: TrainState, action: jax.Array, noise_state: Any, key: jax.Array):
+        """Step all envs with `action` [E, A], insert into replay, track finished episodes; `key`
+        draws the scales of the ended episodes' next noise (per-env scales only)."""
         env_state = step_envs(state.env, action)
         batch, stats, episode_return = _record_step(state.env.obs, action, env_state, state.episode_return)
+        done = env_state.terminated | env_state.truncated
         state = state._replace(
             replay=replay.add(state.replay, batch),
             env=env_state,
-            noise=noise.reset(noise_state, env_state.terminated | env_state.truncated),
+            noise=noise.reset(noise_state, done, jax.random.fold_in(key, NOISE_STREAM)),
             iteration=state.iteration + 1,
             episode_return=episode_return,
         )
@@ -169,7 +180,8 @@ def make_train(
         def one(state: TrainState, _) -> tuple[TrainState, None]:
             key, act_key, *ext_key = jax.random.split(state.key, 2 + extra)
             action = jax.random.uniform(act_key, (num_envs, act_dim), minval=-1.0, maxval=1.0)
-            after, _ = collect(state._replace(key=key), action, state.noise)
+            state = observe(state)
+            after, _ = collect(state._replace(key=key), action, state.noise, act_key)
             if plugin is not None:
                 after, _ = extend(state, action, after, ext_key[0], hp, learning=False)
             return after, None
@@ -179,6 +191,7 @@ def make_train(
 
     def iteration(state: TrainState, hp: HParams) -> tuple[TrainState, tuple[Metrics, Metrics]]:
         key, noise_key, learn_key, *ext_key = jax.random.split(state.key, 3 + extra)
+        state = observe(state)
         noise_params = NoiseParams(sigma=hp.noise_sigma, theta=hp.noise_theta)
         eps, noise_state = noise.sample(state.noise, noise_key, noise_params)
         action = agent.explore(state.agent, state.env.obs, eps)
@@ -186,7 +199,7 @@ def make_train(
         if plugin is not None:
             act_key, ext_key = jax.random.split(ext_key[0])
             action, ext_stats = plugin.act(state, action, act_key, hp)
-        after, stats = collect(state._replace(key=key), action, noise_state)
+        after, stats = collect(state._replace(key=key), action, noise_state, noise_key)
         if plugin is not None:
             after, more = extend(state, action, after, ext_key, hp, learning=True)
             ext_stats = {**ext_stats, **more}
@@ -194,7 +207,7 @@ def make_train(
             agent_state, metrics = run_updates(
                 agent,
                 after.agent,
-                lambda k: replay.sample(after.replay, k),
+                lambda k: replay.sample(after.replay, k, hp.gamma),
                 learn_key,
                 cfg.updates_per_step,
                 hp,

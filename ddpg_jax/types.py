@@ -49,6 +49,8 @@ class Agent(NamedTuple):
         update: `(S, Transition [B], hp) -> (S, Metrics)`, one gradient step; hp traced.
         actor: `(S) -> (networks.Actor, variables)`, the deterministic policy as an actor network:
             `policy(S, obs) == actor.apply(variables, obs)` (what `load_policy` and `export` keep).
+        observe: `(S, obs [E, O]) -> S`, sees the observations the loop collects (e.g. running
+            statistics, `agents.normalized`); None: the agent does not look.
 
     All but `configure` are jittable and vmappable; `hp` is a `config.HParams`.
     """
@@ -61,3 +63,4 @@ class Agent(NamedTuple):
     value: Callable[[Any, jax.Array], jax.Array]
     update: Callable[[Any, Transition, Any], tuple[Any, Metrics]]
     actor: Callable[[Any], tuple[Any, Any]]
+    observe: Callable[[Any, jax.Array], Any] | None = None

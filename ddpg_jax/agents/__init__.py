@@ -11,7 +11,9 @@ value here.
 
 from __future__ import annotations
 
-from ddpg_jax.agents import ddpg, naf
+from typing import Any
+
+from ddpg_jax.agents import ddpg, naf, normalized
 from ddpg_jax.types import Agent
 
 REGISTRY: dict[str, Agent] = {"ddpg": ddpg.AGENT, "td3": ddpg.AGENT, "naf": naf.AGENT}
@@ -25,4 +27,11 @@ def get(algo: str) -> Agent:
     return REGISTRY[algo]
 
 
-__all__ = ["REGISTRY", "ddpg", "get", "naf"]
+def for_config(cfg: Any) -> Agent:
+    """The agent a trainer `Config` describes: `get(cfg.algo)`, with its observations normalised
+    (`normalized.wrap`) when `cfg.obs_norm`."""
+    agent = get(cfg.algo)
+    return normalized.wrap(agent) if cfg.obs_norm else agent
+
+
+__all__ = ["REGISTRY", "ddpg", "for_config", "get", "naf", "normalized"]

@@ -13,7 +13,10 @@ the weight decay can be swept without recompiling. The network shapes and the TD
 static (`DDPGConfig`) and live in `state.static` (not a pytree leaf).
 
 Critics are always stored stacked on a leading axis `[C]` (C = 1 for DDPG, 2 for TD3's twin
-critics) and applied with `jax.vmap`, so one code path serves both.
+critics) and applied with `jax.vmap`, so one code path serves both. With `num_atoms` > 0 each critic
+is distributional (C51, `agents.distributional`): it outputs logits over a fixed support and Q is
+their mean; under twin critics the target distribution is that of the critic whose target mean is
+lower (clipped double Q, as in FastTD3).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import jax.numpy as jnp
 import optax
 
 from ddpg_jax import optim
+from ddpg_jax.agents import distributional
 from ddpg_jax.config import HParams
 from ddpg_jax.networks import Actor, Critic, apply_train
 from ddpg_jax.optim import l2_penalty, soft_update
@@ -53,6 +57,14 @@ class DDPGConfig:
     """TD3: clipped Gaussian noise on the target action."""
     target_network: bool = True
     """False: the online networks stand in for the targets (the paper's ablation)."""
+    num_atoms: int = 0
+    """0: a scalar critic; K ≥ 2: a C51 critic over K atoms spanning [v_min, v_max]."""
+    v_min: float = -10.0
+    """Smallest atom of the distributional critic's support."""
+    v_max: float = 10.0
+    """Largest atom of the distributional critic's support."""
+    bf16: bool = False
+    """Matrix products on bfloat16 inputs with float32 accumulation (`networks.Dense`)."""
 
     @classmethod
     def of(cls, cfg: Any) -> DDPGConfig:
@@ -65,6 +77,10 @@ class DDPGConfig:
             policy_delay=cfg.policy_delay,
             target_smoothing=cfg.target_smoothing,
             target_network=cfg.target_network,
+            num_atoms=cfg.num_atoms if cfg.distributional else 0,
+            v_min=float(cfg.v_min),
+            v_max=float(cfg.v_max),
+            bf16=cfg.bf16,
         )
 
 
@@ -82,11 +98,21 @@ class AgentStatic:
 
     @property
     def actor(self) -> Actor:
-        return Actor(self.act_dim, self.config.actor_hidden, self.config.norm)
+        return Actor(self.act_dim, self.config.actor_hidden, self.config.norm, bf16=self.config.bf16)
 
     @property
     def critic(self) -> Critic:
-        return Critic(self.config.critic_hidden, self.config.norm)
+        c = self.config
+        return Critic(c.critic_hidden, c.norm, atoms=c.num_atoms, bf16=c.bf16)
+
+    @property
+    def support(self) -> jax.Array:
+        """The distributional critic's atoms [K] (`num_atoms` > 0 only)."""
+        return distributional.support(self.config.num_atoms, self.config.v_min, self.config.v_max)
+
+    def q(self, out: jax.Array) -> jax.Array:
+        """Q from a critic's output: the output itself, or the mean of its distribution."""
+        return distributional.expectation(out, self.support) if self.config.num_atoms else out
 
 
 @flax.struct.dataclass
@@ -153,15 +179,17 @@ def value(state: AgentState, obs: jax.Array) -> jax.Array:
 
 def q_values(state: AgentState, obs: jax.Array, action: jax.Array) -> jax.Array:
     """Q(s, a) of every critic in inference mode.  [..., O], [..., A] -> [C, ...]."""
-    critic = state.static.critic
-    return jax.vmap(lambda v: critic.apply(v, obs, action, train=False))(state.critic)
+    static = state.static
+    return jax.vmap(lambda v: static.q(static.critic.apply(v, obs, action, train=False)))(state.critic)
 
 
 def critic_target(state: AgentState, batch: Transition, hp: HParams, key: jax.Array) -> jax.Array:
     """y = r + γ·d·min_c Q'_c(s', μ'(s') [+ clip(ε, −c, c)]) — DDPG Alg. 1 / TD3 eq. (10) and §5.3.
 
     With `target_network=False` the online networks stand in for the targets (the paper's ablation).
-    Returns y: [B], without gradient.
+    A distributional critic's target is the projected distribution of r + γ·d·Z'_c(s', a') of the
+    critic c with the lowest mean (C51, Bellemare et al. 2017, Alg. 1; `distributional.project`).
+    Returns y: [B] (or [B, K] target probabilities), without gradient.
     """
     static = state.static
     actor_t = state.actor_target if static.config.target_network else state.actor
@@ -171,18 +199,26 @@ def critic_target(state: AgentState, batch: Transition, hp: HParams, key: jax.Ar
         eps = jax.random.normal(key, next_action.shape) * hp.target_noise
         eps = jnp.clip(eps, -hp.target_noise_clip, hp.target_noise_clip)
         next_action = jnp.clip(next_action + eps, -1.0, 1.0)
-    q_next = jax.vmap(lambda v: static.critic.apply(v, batch.next_obs, next_action, train=False))(critic_t)
-    y = batch.reward + hp.gamma * batch.discount * jnp.min(q_next, axis=0)
+    out = jax.vmap(lambda v: static.critic.apply(v, batch.next_obs, next_action, train=False))(critic_t)
+    if not static.config.num_atoms:
+        y = batch.reward + hp.gamma * batch.discount * jnp.min(out, axis=0)
+        return jax.lax.stop_gradient(y)
+    lowest = jnp.argmin(static.q(out), axis=0)  # [B]: clipped double Q on the critics' means
+    probs = jnp.take_along_axis(jax.nn.softmax(out, axis=-1), lowest[None, :, None], axis=0)[0]
+    y = distributional.project(probs, batch.reward, hp.gamma * batch.discount, static.support)
     return jax.lax.stop_gradient(y)
 
 
 def critic_loss(critic_params: Any, state: AgentState, batch: Transition, y: jax.Array, hp: HParams):
-    """L = Σ_c mean_B (Q_c(s, a) − y)² + λ·½Σ‖W‖² (DDPG §7: λ = 1e-2 on the critic's weights)."""
+    """L = Σ_c mean_B (Q_c(s, a) − y)² + λ·½Σ‖W‖² (DDPG §7: λ = 1e-2 on the critic's weights); for a
+    distributional critic the squared error is the cross-entropy −Σ_j y_j log p_c,j(s, a) (C51)."""
     static = state.static
 
     def one(params, variables):
-        q, new_vars = apply_train(static.critic, {**variables, "params": params}, batch.obs, batch.action)
-        return jnp.mean(jnp.square(q - y)), (q, new_vars)
+        out, new_vars = apply_train(static.critic, {**variables, "params": params}, batch.obs, batch.action)
+        if static.config.num_atoms:
+            return jnp.mean(distributional.cross_entropy(out, y)), (static.q(out), new_vars)
+        return jnp.mean(jnp.square(out - y)), (out, new_vars)
 
     td, (q, new_vars) = jax.vmap(one)(critic_params, state.critic)
     loss = jnp.sum(td) + hp.critic_weight_decay * l2_penalty(critic_params)
@@ -190,14 +226,15 @@ def critic_loss(critic_params: Any, state: AgentState, batch: Transition, y: jax
 
 
 def actor_loss(actor_params: Any, state: AgentState, critic: Variables, batch: Transition):
-    """J = −mean_B Q_1(s, μ(s)); its gradient is the deterministic policy gradient (DDPG eq. 6)."""
+    """J = −mean_B Q_1(s, μ(s)); its gradient is the deterministic policy gradient (DDPG eq. 6).
+    A distributional critic's Q is its mean."""
     static = state.static
     action, new_actor = apply_train(static.actor, {**state.actor, "params": actor_params}, batch.obs)
     first = jax.tree.map(lambda x: x[0], critic)
     # The critic runs in training mode here so its state-path batch norm sees the same statistics as
     # in its own update; its running averages are not touched by the actor step.
-    q, _ = apply_train(static.critic, first, batch.obs, action)
-    return -jnp.mean(q), new_actor
+    out, _ = apply_train(static.critic, first, batch.obs, action)
+    return -jnp.mean(static.q(out)), new_actor
 
 
 def update(state: AgentState, batch: Transition, hp: HParams) -> tuple[AgentState, Metrics]:

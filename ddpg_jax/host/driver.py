@@ -60,7 +60,7 @@ def make_env(cfg: Config):
 def build_trainer(cfg: Config, env: Any, mb: MBConfig | None = None) -> Trainer:
     """The loop's pure functions for `cfg` on `env` — with model-based NAF's plug-in when `mb` is
     given. Validates eagerly (raises `ConfigError`); compiles nothing."""
-    agent = agents.get(cfg.algo)
+    agent = agents.for_config(cfg)
     plugin = None if mb is None else make_plugin(cfg, mb, env, agent)
     return make_train(cfg, env, agent, plugin)
 

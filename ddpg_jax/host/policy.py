@@ -9,7 +9,8 @@ held the task's sizes loads the task once to read them, and traces nothing eithe
 
     policy.json   format, algorithm, task, obs_dim, act_dim, the actor's architecture
                   (μ(s) = tanh(mlp(s)): hidden widths, ReLU, normalisation), the checkpoint's step,
-                  and the observation normalisation (none yet: observations are used as they are)
+                  and the observation normalisation: null, or the running mean and variance and
+                  x̂ = clip((x − mean)/√(var + eps), ±clip) applied before the MLP (`Config.obs_norm`)
     policy.npz    the actor's variables, one array per "/"-joined path (params/dense_0/kernel, …)
     policy.jax    the policy obs [B, O] -> action [B, A] as a serialised `jax.export` artifact, B
                   symbolic: `jax.export.deserialize(open(path, "rb").read()).call(obs)` with jax alone
@@ -25,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ddpg_jax import agents
+from ddpg_jax import agents, normalizer
 from ddpg_jax.host import driver, rundir
 from ddpg_jax.host.checkpoint import Checkpointer, locate
 from ddpg_jax.types import Agent
@@ -54,7 +55,7 @@ def load_policy(run_dir: str | Path, spec: Any = None) -> Policy:
     `spec` (the task's `EnvSpec`) is needed only for runs whose config.json predates its "spec"."""
     ckpt_dir, records, index = locate(Path(run_dir))
     rec = records[index]
-    agent = agents.get(rec.cfg.algo)
+    agent = agents.for_config(rec.cfg)
     obs_dim, act_dim = (spec.obs_dim, spec.act_dim) if spec is not None else _sizes(Path(run_dir), rec)
     spec = _Spec(obs_dim, act_dim)
     keys = jnp.stack([jax.random.key(r.seed) for r in records])
@@ -119,7 +120,7 @@ def export_policy(run_dir: str | Path, out: str | Path) -> dict[str, Any]:
             "output": "tanh",
             "norm": actor.norm,
         },
-        "observation_normalization": None,
+        "observation_normalization": _obs_norm(actor, variables),
         "action_bounds": [-1.0, 1.0],
         "npz": "policy.npz",
         "jax_export": "policy.jax",
@@ -127,6 +128,20 @@ def export_policy(run_dir: str | Path, out: str | Path) -> dict[str, Any]:
     }
     rundir.write_json(out / "policy.json", info)
     return info
+
+
+def _obs_norm(actor: Any, variables: dict) -> dict[str, Any] | None:
+    """policy.json's description of the observation normalisation (the npz holds it too)."""
+    if not getattr(actor, "obs_norm", False):
+        return None
+    stats = variables["obs_norm"]
+    return {
+        "function": "clip((obs - mean) / sqrt(var + eps), -clip, clip)",
+        "mean": np.asarray(stats["mean"]).tolist(),
+        "var": np.asarray(stats["var"]).tolist(),
+        "eps": normalizer.EPS,
+        "clip": normalizer.CLIP,
+    }
 
 
 def _platforms() -> tuple[str, ...]:

@@ -113,7 +113,7 @@ def make_model_nn(env: Any, mbcfg: MBConfig) -> nn_model.NNModel:
 
 def make_train_mb(cfg: Config, mbcfg: MBConfig, env: Any, agent: Agent | None = None) -> Trainer:
     """The one loop with the model-based plug-in: `make_train(cfg, env, agent, make_plugin(...))`."""
-    agent = agents.get(cfg.algo) if agent is None else agent
+    agent = agents.for_config(cfg) if agent is None else agent
     return make_train(cfg, env, agent, make_plugin(cfg, mbcfg, env, agent))
 
 
