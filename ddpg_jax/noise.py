@@ -37,7 +37,14 @@ class NoiseState(NamedTuple):
     """Per-env process state (all zeros for the stateless kinds)."""
 
     x: jax.Array  # [E, A]
-    scale: jax.Array | None = None  # [E] per-env σ with `sigma_range`; None: params.sigma for all
+
+
+class ScaledNoiseState(NamedTuple):
+    """`NoiseState` with per-env scales (`sigma_range`): a type of its own, so that the state
+    without them keeps its structure (and old checkpoints theirs)."""
+
+    x: jax.Array  # [E, A]
+    scale: jax.Array  # [E] each env's σ, in place of params.sigma
 
 
 class Noise(NamedTuple):
@@ -80,14 +87,14 @@ def _make(
             raise ValueError("noise with sigma_range needs a key at init and reset")
         return jax.random.uniform(key, (num_envs,), jnp.float32, *sigma_range)
 
-    def init(num_envs: int, key: jax.Array | None = None) -> NoiseState:
+    def init(num_envs: int, key: jax.Array | None = None) -> NoiseState | ScaledNoiseState:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs <= 0:
             raise ValueError(f"num_envs={num_envs!r} must be a positive int")
-        scale = None if sigma_range is None else draw(key, num_envs)
-        return NoiseState(x=jnp.zeros((num_envs, act_dim), jnp.float32), scale=scale)
+        x = jnp.zeros((num_envs, act_dim), jnp.float32)
+        return NoiseState(x=x) if sigma_range is None else ScaledNoiseState(x, draw(key, num_envs))
 
     def sample(state: NoiseState, key: jax.Array, params: NoiseParams) -> tuple[jax.Array, NoiseState]:
-        if state.scale is not None:
+        if isinstance(state, ScaledNoiseState):
             params = params._replace(sigma=state.scale[:, None])
         noise = step(state, key, params)
         return noise, (state._replace(x=noise) if stateful else state)
@@ -97,9 +104,9 @@ def _make(
         if done.shape != state.x.shape[:1]:
             raise ValueError(f"done has shape {done.shape}, expected {state.x.shape[:1]}")
         x = jnp.where(done[:, None], jnp.zeros_like(state.x), state.x)
-        if state.scale is None:
+        if not isinstance(state, ScaledNoiseState):
             return NoiseState(x=x)
-        return NoiseState(x=x, scale=jnp.where(done, draw(key, done.shape[0]), state.scale))
+        return ScaledNoiseState(x, jnp.where(done, draw(key, done.shape[0]), state.scale))
 
     return Noise(init=init, sample=sample, reset=reset)
 

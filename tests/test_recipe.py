@@ -98,7 +98,7 @@ def test_per_env_scales_lie_in_range_and_are_redrawn_only_at_episode_ends():
     s1 = np.asarray(after.scale)
     np.testing.assert_array_equal(s1[~np.asarray(done)], s0[~np.asarray(done)])
     assert np.all(s1[np.asarray(done)] != s0[np.asarray(done)])
-    assert make_noise("gaussian", 3).init(4).scale is None  # off: the state is as before
+    assert make_noise("gaussian", 3).init(4)._fields == ("x",)  # off: the state is as before
     with pytest.raises(ValueError, match="needs a key"):
         noise.init(4)
 
