@@ -101,7 +101,7 @@ class Config:
     """Largest atom of the distributional critic's support."""
     noise_sigma_min: float = 0.0
     """With noise_sigma_max > 0: per-env exploration scales σ_e ~ U[min, max], drawn at each reset,
-    in place of `HParams.noise_sigma` (FastTD3)."""
+    in place of `HParams.noise_sigma` (FastTD3), which is then unused (a grid over it is refused)."""
     noise_sigma_max: float = 0.0
     """0: one scale for all envs (`HParams.noise_sigma`); see noise_sigma_min."""
     bf16: bool = False
@@ -278,18 +278,24 @@ def validate(cfg: Config, hp: HParams) -> None:
         raise ConfigError(f"warmup_steps={cfg.warmup_steps} must be >= batch_size={cfg.batch_size}")
     if cfg.distributional and cfg.algo == "naf":
         raise ConfigError("distributional applies to ddpg and td3 (NAF's Q is quadratic in the action)")
-    if cfg.distributional and (cfg.num_atoms < 2 or not cfg.v_min < cfg.v_max):
-        raise ConfigError(f"num_atoms={cfg.num_atoms} must be >= 2 and v_min={cfg.v_min} < v_max={cfg.v_max}")
+    if cfg.distributional and cfg.num_atoms < 2:
+        raise ConfigError(f"num_atoms={cfg.num_atoms}; must be >= 2")
+    if cfg.distributional and not (math.isfinite(cfg.v_min) and math.isfinite(cfg.v_max)):
+        raise ConfigError(f"v_min={cfg.v_min}, v_max={cfg.v_max}; must be finite")
+    if cfg.distributional and not cfg.v_min < cfg.v_max:
+        raise ConfigError(f"v_min={cfg.v_min} must be < v_max={cfg.v_max}")
     if cfg.bf16 and cfg.algo == "naf":
-        raise ConfigError("bf16 applies to ddpg and td3")
+        raise ConfigError("bf16=True applies to ddpg and td3, not algo=naf")
     if cfg.noise_sigma_max > 0 and not 0 <= cfg.noise_sigma_min <= cfg.noise_sigma_max:
         raise ConfigError(
             f"noise_sigma_min={cfg.noise_sigma_min} must be in [0, noise_sigma_max={cfg.noise_sigma_max}]"
         )
     if cfg.noise_sigma_max > 0 and cfg.noise == "none":
         raise ConfigError("noise_sigma_min/max need noise=gaussian or ou")
-    if cfg.noise_sigma_max < 0 or (cfg.noise_sigma_min != 0 and cfg.noise_sigma_max == 0):
-        raise ConfigError("noise_sigma_max must be > 0 to use noise_sigma_min (0: off)")
+    if cfg.noise_sigma_max < 0:
+        raise ConfigError(f"noise_sigma_max={cfg.noise_sigma_max}; must be >= 0 (0: off)")
+    if cfg.noise_sigma_min != 0 and cfg.noise_sigma_max == 0:
+        raise ConfigError(f"noise_sigma_min={cfg.noise_sigma_min} needs noise_sigma_max > 0 (0: off)")
     values = {k: np.asarray(v) for k, v in hp._asdict().items()}
     for k, v in values.items():
         if not np.all(np.isfinite(v)):

@@ -31,7 +31,8 @@ class RunningStats(NamedTuple):
 
     mean: jax.Array  # [O]
     var: jax.Array  # [O] population variance (ddof 0)
-    count: jax.Array  # [] float32, observations seen
+    count: jax.Array  # [] float32, observations seen (exact to 2^24; beyond, the weights n_b/n
+    # round at relative 1e-7, which does not matter for a normaliser)
 
 
 def init(obs_dim: int) -> RunningStats:

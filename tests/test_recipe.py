@@ -17,7 +17,7 @@ from probes import Probe
 from ddpg_jax import agents, ddpg, normalizer
 from ddpg_jax.agents import distributional
 from ddpg_jax.config import Config, ConfigError, HParams, validate
-from ddpg_jax.host import rundir
+from ddpg_jax.host import rundir, sweep
 from ddpg_jax.host.driver import RunSpec, drive, make_env
 from ddpg_jax.host.overrides import apply_overrides
 from ddpg_jax.host.policy import export_policy, load_policy
@@ -241,19 +241,34 @@ def test_resume_equals_the_uninterrupted_run_with_every_piece_on(tmp_path):
     np.testing.assert_allclose(exported.call(obs), policy(obs), atol=1e-6)
 
 
-def test_bad_recipe_settings_are_one_line_errors():
+def test_bad_recipe_settings_are_one_line_errors(tmp_path):
     for bad, match in [
         (dict(n_step=0), "n_step=0"),
         (dict(algo="naf", distributional=True), "distributional applies"),
         (dict(distributional=True, num_atoms=1), "num_atoms=1"),
         (dict(distributional=True, v_min=1.0, v_max=1.0), "v_min"),
         (dict(noise_sigma_min=0.5, noise_sigma_max=0.2), "noise_sigma_min=0.5"),
-        (dict(noise_sigma_min=0.1), "noise_sigma_max must be > 0"),
+        (dict(noise_sigma_min=0.1), "noise_sigma_min=0.1 needs noise_sigma_max > 0"),
         (dict(noise="none", noise_sigma_max=0.2), "need noise="),
+        (dict(noise_sigma_max=-0.1), "noise_sigma_max=-0.1"),
+        (dict(distributional=True, v_min=-float("inf")), "must be finite"),
+        (dict(algo="naf", bf16=True), "bf16=True applies"),
     ]:
         cfg, hp = probe_cfg(**bad)
         with pytest.raises(ConfigError, match=match):
             validate(cfg, hp)
+    # a traced grid over σ that per-env scales would ignore: refused before anything is written
+    with pytest.raises(ConfigError, match="--grid noise_sigma has no effect"):
+        sweep.run_sweep(
+            env="pendulum_swingup",
+            algo="ddpg",
+            preset="fast",
+            seeds=1,
+            out=tmp_path / "sweep",
+            grid=["noise_sigma=0.1,0.2"],
+            sets=["noise_sigma_max=0.5"],
+        )
+    assert not (tmp_path / "sweep").exists()
 
 
 def test_obs_norm_wraps_every_agent_of_the_registry():

@@ -78,8 +78,9 @@ class DDPGConfig:
             target_smoothing=cfg.target_smoothing,
             target_network=cfg.target_network,
             num_atoms=cfg.num_atoms if cfg.distributional else 0,
-            v_min=float(cfg.v_min),
-            v_max=float(cfg.v_max),
+            # the support only where it is used: a scalar critic's program does not depend on it
+            v_min=float(cfg.v_min) if cfg.distributional else DDPGConfig.v_min,
+            v_max=float(cfg.v_max) if cfg.distributional else DDPGConfig.v_max,
             bf16=cfg.bf16,
         )
 
@@ -249,8 +250,9 @@ def update(state: AgentState, batch: Transition, hp: HParams) -> tuple[AgentStat
       batch: `Transition` with leading axis [B].
       hp: traced `HParams` (uses actor_lr, critic_lr, critic_weight_decay, gamma, tau, target_noise*).
     Returns:
-      (new state, metrics: losses/critic_loss, losses/actor_loss, losses/actor_updated (1.0 when the
-      actor moved this step), losses/q_values).
+      (new state, metrics: losses/critic_loss (per critic; for a C51 critic the cross-entropy to the
+      target, which includes the target's entropy and so stays above 0), losses/actor_loss,
+      losses/actor_updated (1.0 when the actor moved this step), losses/q_values).
     """
     static = state.static
     key, smooth_key = jax.random.split(state.key)

@@ -119,6 +119,7 @@ def export_policy(run_dir: str | Path, out: str | Path) -> dict[str, Any]:
             "activation": "relu",
             "output": "tanh",
             "norm": actor.norm,
+            "matmul": "bfloat16 inputs, float32 accumulation" if actor.bf16 else "float32",
         },
         "observation_normalization": _obs_norm(actor, variables),
         "action_bounds": [-1.0, 1.0],

@@ -57,6 +57,8 @@ def run_sweep(
         cfg_point, mb_point = split_static(s_point)
         cfg = dataclasses.replace(base_cfg, **cfg_point)
         mb = dataclasses.replace(base_mb, **mb_point) if base_mb is not None else None
+        if cfg.noise_sigma_range is not None and "noise_sigma" in traced:
+            raise ConfigError("--grid noise_sigma has no effect with noise_sigma_max > 0 (per-env σ)")
         points = []
         for t_point in combos(traced):
             hp = base_hp._replace(**t_point)

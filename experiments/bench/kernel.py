@@ -13,6 +13,8 @@ observations, actions in [-1, 1], rewards, discount 1), one gradient update per 
 - ``+sample`` rows draw each minibatch inside the scan from our device replay
   (`replay.make_replay`, filled with random data), as the training loop does.
 
+``samples_per_s`` is batch × updates/s (the figure that compares kernels across batch sizes);
+``--ours-set`` puts `--set` items (distributional, bf16, obs_norm, …) on our rows.
 ``ratio_to_plain`` is ours / plain of the same algorithm (NAF against plain DDPG: there is no plain
 NAF here). A TD3 "update" is one critic step (the actor moves on every second one). Medians of
 ``--repeats`` timed calls after a warm-up call; compile time separate. ``--tiny`` runs CPU sizes.
@@ -155,10 +157,14 @@ def make_plain(
 # Ours ----------------------------------------------------------------------------------------------
 
 
-def make_ours(algo: str, norm: str, obs_dim: int, act_dim: int, hidden: Sequence[int], batch_size: int):
-    """(init(key) -> AgentState, update(state, batch, hp), hp) of our agent with the loop's settings."""
+def make_ours(
+    algo: str, norm: str, obs_dim: int, act_dim: int, hidden: Sequence[int], batch_size: int, sets=()
+):
+    """(init(key) -> AgentState, update(state, batch, hp), hp) of our agent with the loop's settings;
+    `sets` (`--set` items: distributional, bf16, obs_norm, …) on top."""
     from ddpg_jax import agents
     from ddpg_jax.config import validate
+    from ddpg_jax.host.overrides import apply_overrides
     from ddpg_jax.host.presets import make_preset
 
     preset = "td3" if algo == "td3" else "fast"
@@ -166,8 +172,9 @@ def make_ours(algo: str, norm: str, obs_dim: int, act_dim: int, hidden: Sequence
     cfg = dataclasses.replace(
         cfg, actor_hidden=tuple(hidden), critic_hidden=tuple(hidden), norm=norm, batch_size=batch_size
     )
+    cfg, hp = apply_overrides(cfg, hp, list(sets))
     validate(cfg, hp)
-    agent = agents.get(algo)
+    agent = agents.for_config(cfg)
     spec = types.SimpleNamespace(obs_dim=obs_dim, act_dim=act_dim)
     hp = hp.as_arrays()
     return (lambda key: agent.init(key, spec, agent.configure(cfg), hp)), agent.update, hp
@@ -224,7 +231,9 @@ def time_variant(name: str, args, batches, replay) -> dict:
         step = lambda s, b, hp: update(s, b)
     else:
         algo, norm = base.split(":")
-        init, update, hp = make_ours(algo, norm, args.obs_dim, args.act_dim, args.hidden, args.batch_size)
+        init, update, hp = make_ours(
+            algo, norm, args.obs_dim, args.act_dim, args.hidden, args.batch_size, args.ours_set
+        )
         step = update
     state = jax.jit(init)(key)
 
@@ -254,6 +263,8 @@ def time_variant(name: str, args, batches, replay) -> dict:
         "batch_size": args.batch_size,
         "updates": args.updates,
         "updates_per_s": args.updates / run_s,
+        "samples_per_s": args.batch_size * args.updates / run_s,
+        "ours_set": [] if base.startswith("plain_") else list(args.ours_set),
         "compile_s": compile_s,
     }
 
@@ -283,7 +294,9 @@ def main(argv=None) -> int:
     p.add_argument("--act-dim", type=int, default=6, help="default: cheetah_run's")
     p.add_argument("--replay-capacity", type=int, default=1_000_000, help="for the +sample rows")
     p.add_argument("--replay-envs", type=int, default=128, help="for the +sample rows")
+    p.add_argument("--ours-set", default="", help="comma list KEY=VALUE for our rows (e.g. bf16=true)")
     args = p.parse_args(argv)
+    args.ours_set = [s for s in args.ours_set.split(",") if s]
     configure_xla()  # the flags `ddpg-jax` runs with, before JAX's first computation
     if args.tiny:
         args.hidden, args.batch_size, args.updates = "32,32", 16, 8

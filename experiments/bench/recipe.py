@@ -95,6 +95,11 @@ def run_candidate(env_name, algo, name, sets, seeds, threshold, max_steps, max_s
             }
         )
     reached = [p for p in per_seed if p["train_s_to_score"] is not None]
+
+    def median(key: str) -> float | None:  # a seed that never reached the score counts as infinite
+        m = statistics.median([p[key] if p[key] is not None else float("inf") for p in per_seed])
+        return None if m == float("inf") else m
+
     return {
         "figure": "recipe",
         "candidate": name,
@@ -106,15 +111,11 @@ def run_candidate(env_name, algo, name, sets, seeds, threshold, max_steps, max_s
         "device": jax.devices()[0].device_kind,
         "compile_s": compile_s,
         "reached": f"{len(reached)}/{seeds}",
-        "median_train_s_to_score": statistics.median([p["train_s_to_score"] for p in reached])
-        if len(reached) * 2 > seeds
-        else None,
-        "median_env_steps_to_score": statistics.median([p["env_steps_to_score"] for p in reached])
-        if len(reached) * 2 > seeds
-        else None,
+        "median_train_s_to_score": median("train_s_to_score"),
+        "median_env_steps_to_score": median("env_steps_to_score"),
         "env_steps_run": steps,
         "train_s_run": walls[-1],
-        "env_steps_per_s": (steps - cfg.warmup_iterations * cfg.num_envs) * seeds / max(walls[-1], 1e-9),
+        "env_steps_per_s": steps * seeds / max(walls[-1], 1e-9),  # warm-up, chunks and evaluations
         "per_seed": per_seed,
         "returns": evals_arr.round(1).tolist(),
     }
