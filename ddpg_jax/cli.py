@@ -12,17 +12,25 @@ import sys
 from pathlib import Path
 from typing import Annotated, Literal
 
-import jax
 import tyro
 
 import envs
 from ddpg_jax.config import CONFIG_KEYS, HPARAM_KEYS, MB_KEYS, ConfigError, MBConfig
-from ddpg_jax.host import evaluate, planner, policy, program_cache, report, score, sweep, xla_flags
+from ddpg_jax.host import (
+    distributed,
+    evaluate,
+    planner,
+    policy,
+    program_cache,
+    report,
+    score,
+    sweep,
+    xla_flags,
+)
 from ddpg_jax.host.driver import train_run
 from ddpg_jax.host.logger import NonFiniteError
 from ddpg_jax.host.overrides import TOP_LEVEL, apply_sets
 from ddpg_jax.host.presets import make_preset
-from ddpg_jax.host.rundir import write_json
 
 Repeated = Annotated[list[str], tyro.conf.UseAppendAction]
 SET_HELP = (
@@ -117,9 +125,14 @@ class SweepArgs(Recipe):
     """Sweep directory."""
     memory_limit_gb: float | None = None
     """Device memory the sweep may use (default: what the device reports, or 70% of free RAM)."""
+    cluster: tyro.conf.OmitArgPrefixes[distributed.ClusterArgs] = dataclasses.field(
+        default_factory=distributed.ClusterArgs
+    )
+    """Several processes (machines): every one runs the same command with its --process-id."""
 
 
 def cmd_sweep(args: SweepArgs) -> int:
+    distributed.initialize(args.cluster, args.out)  # before JAX's first computation
     sets = list(args.set) + ([f"total_steps={args.total_steps}"] if args.total_steps is not None else [])
     result = sweep.run_sweep(
         env=args.env,
@@ -137,7 +150,7 @@ def cmd_sweep(args: SweepArgs) -> int:
         record=dataclasses.asdict(args),
     )
     print(f"{result['runs']} runs in {result['groups']} compiled group(s); sweep directory: {result['dir']}")
-    for entry in result["index"]:
+    for entry in result["index"] if distributed.is_main() else []:
         s = entry["summary"]
         print(
             f"  {entry['label']:40s} seed {entry['seed']:3d}  final {s['final_eval_return']:8.1f}  "
@@ -158,9 +171,14 @@ class ResumeArgs:
     """Hide the progress bar."""
     no_program_cache: bool = False
     """Compile every program instead of loading it from the program cache."""
+    cluster: tyro.conf.OmitArgPrefixes[distributed.ClusterArgs] = dataclasses.field(
+        default_factory=distributed.ClusterArgs
+    )
+    """A sweep of several processes: the flags it was started with."""
 
 
 def cmd_resume(args: ResumeArgs) -> int:
+    distributed.initialize(args.cluster, args.dir)
     result = sweep.resume(
         args.dir,
         total_steps=args.total_steps,
@@ -222,28 +240,10 @@ class PlanArgs:
 
 
 def cmd_plan(args: PlanArgs) -> int:
-    if args.episodes < 1 or args.random_episodes < 1:
-        raise ConfigError(f"episodes={args.episodes}, random_episodes={args.random_episodes}; expected >= 1")
-    if args.steps is not None and args.steps < 1:
-        raise ConfigError(f"steps={args.steps}; expected >= 1")
-    try:
-        env = envs.make(args.env)
-    except ValueError as err:
-        raise ConfigError(str(err)) from None
-    print(f"{env.spec.name}: compiling the iLQG planner for {args.episodes} episodes …", file=sys.stderr)
-    record = planner.plan_anchors(
-        env, args.episodes, jax.random.key(args.seed), random_episodes=args.random_episodes, steps=args.steps
+    record, path = planner.write_anchors(
+        args.env, args.episodes, args.random_episodes, args.out, steps=args.steps, seed=args.seed
     )
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "anchors.json"
-    write_json(path, {"format": planner.ANCHORS_FORMAT, "tasks": {env.spec.name: record}})
-    p, r = record["planner"], record["random"]
-    print(
-        f"{env.spec.name}: iLQG {p['mean']:.1f} ± {p['std']:.1f} ({p['episodes']} episodes), random "
-        f"{r['mean']:.1f} ± {r['std']:.1f} ({r['episodes']}), {record['episode_steps']} steps, "
-        f"{p['wall_seconds_per_control_step'] * 1e3:.1f} ms per control step on {record['device']}"
-    )
+    print(planner.describe(record))
     print(f"wrote {path}")
     return 0
 
@@ -388,6 +388,13 @@ COMMANDS = {
 }
 
 
+ERRORS = {
+    ConfigError: (2, "error"),
+    NonFiniteError: (3, "stopped"),
+    distributed.DistributedError: (1, "stopped"),
+}
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     xla_flags.configure()  # before JAX's first computation: CPU runs bitwise for any vmap width
@@ -399,13 +406,13 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "deterministic", False):
         xla_flags.add(xla_flags.GPU_DETERMINISTIC)  # before the backend starts: the run has not yet
     try:
-        return handler(args)
-    except ConfigError as err:
-        print(f"ddpg-jax: error: {err}", file=sys.stderr)
-        return 2
-    except NonFiniteError as err:
-        print(f"ddpg-jax: stopped: {err}", file=sys.stderr)
-        return 3
+        code = distributed.call(handler, args, known=tuple(ERRORS))
+    except tuple(ERRORS) as err:
+        code, word = next(v for kind, v in ERRORS.items() if isinstance(err, kind))
+        print(f"ddpg-jax: {word}: {err}", file=sys.stderr)
+    if code and distributed.multi():
+        distributed.exit_now(code)  # not the runtime's shutdown barrier: a peer may be gone
+    return code
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ import numpy as np
 import envs
 from ddpg_jax import agents
 from ddpg_jax.config import Config, ConfigError, HParams, MBConfig, validate
-from ddpg_jax.host import programs, rundir
+from ddpg_jax.host import distributed, programs, rundir
 from ddpg_jax.host.checkpoint import Checkpointer, has_checkpoint
 from ddpg_jax.host.logger import Logger, NonFiniteError, first_non_finite, log_line, progress_bar, to_host
 from ddpg_jax.host.plots import plot_run
@@ -233,7 +233,9 @@ def drive(
     sharding = run_sharding(width) if shard else None
 
     def place(tree):
-        return tree if sharding is None else jax.device_put(tree, sharding)
+        if sharding is None:
+            return tree
+        return distributed.put(tree, sharding) if distributed.multi() else jax.device_put(tree, sharding)
 
     keys, hps = place(keys), place(hps)
     cache = ProgramCache(enabled=program_cache)
@@ -244,7 +246,8 @@ def drive(
     t0 = time.perf_counter() - compile_s
 
     ckpt = Checkpointer(state_dir, keep=cfg.keep_checkpoints)
-    loggers = [Logger(r.out) for r in runs]
+    mine = set(distributed.local_runs(sharding, width))  # the runs whose records this process writes
+    loggers = [Logger(r.out) if i in mine else None for i, r in enumerate(runs)]
     env_steps_per_chunk = cfg.steps_per_chunk * cfg.num_envs
     warmup_steps = cfg.warmup_iterations * cfg.num_envs
     start_chunk = 0
@@ -252,8 +255,14 @@ def drive(
     if resume:
 
         def abstract_of(w):  # the program's own carry, or (another stored width) a traced one
-            if w == width:
-                return built.abstract
+            if w == width:  # restored straight onto the run sharding (over several processes: its shards)
+                return jax.tree.map(
+                    lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), built.abstract
+                )
+            if distributed.multi():
+                raise ConfigError(
+                    f"the checkpoint holds another number of runs than {w}: resume it as it ran"
+                )
             idx = np.minimum(np.arange(w), num - 1)
             return jax.eval_shape(jax.vmap(trainer.init), keys[idx], jax.tree.map(lambda x: x[idx], hps))
 
@@ -266,6 +275,8 @@ def drive(
         histories = meta["histories"]
         done_steps = warmup_steps + start_chunk * env_steps_per_chunk
         for r, logger in zip(runs, loggers, strict=True):
+            if logger is None:
+                continue
             rundir.truncate_metrics(r.out, done_steps)
             carried = [
                 x["charts/episodic_return"]
@@ -278,7 +289,9 @@ def drive(
         # A first checkpoint before any update: a run never ends without one to fall back to.
         ckpt.save(warmup_steps, state, {"chunks_done": 0, "histories": histories})
 
-    bar = progress_bar(progress, total=cfg.num_chunks, initial=start_chunk, desc=cfg.env)
+    bar = progress_bar(
+        progress and distributed.is_main(), total=cfg.num_chunks, initial=start_chunk, desc=cfg.env
+    )
     train_s = eval_s = 0.0  # chunks and evaluations; the evaluations' part
     try:
         for c in range(start_chunk, cfg.num_chunks):
@@ -287,7 +300,7 @@ def drive(
             jax.block_until_ready(metrics)
             t_eval = time.perf_counter()
             state, evaluation = evaluate(state, hps)
-            metrics = jax.device_get({**metrics, **evaluation})
+            metrics = distributed.gather({**metrics, **evaluation})  # every run's, on every process
             dt = time.perf_counter() - t_chunk
             train_s += dt
             eval_s += time.perf_counter() - t_eval
@@ -302,7 +315,8 @@ def drive(
                         f"last good checkpoint kept in {ckpt.directory}"
                     )
                 wall = time.perf_counter() - t0
-                logger.write(log_line(m, env_steps, env_steps_per_chunk / dt, wall, logger.last_return))
+                if logger is not None:
+                    logger.write(log_line(m, env_steps, env_steps_per_chunk / dt, wall, logger.last_return))
                 histories[i].append(
                     {
                         "step": env_steps,
@@ -323,12 +337,13 @@ def drive(
         if bar is not None:
             bar.close()
         for logger in loggers:
-            logger.close()
+            if logger is not None:
+                logger.close()
         ckpt.close()
 
     summaries = []
     device = versions()["device"]
-    for run, history in zip(runs, histories, strict=True):
+    for i, (run, history) in enumerate(zip(runs, histories, strict=True)):
         summary = {
             "env": cfg.env,
             "algo": cfg.algo,
@@ -344,8 +359,10 @@ def drive(
             "device": device,
             "compilation_cache": cache_dir,
         }
-        rundir.write_summary(run.out, summary)
         summaries.append(summary)
+        if i not in mine:
+            continue
+        rundir.write_summary(run.out, summary)
         if plots:
             plot_run(run.out, history, title=f"{cfg.algo} on {cfg.env} (seed {run.seed})")
     return summaries, state

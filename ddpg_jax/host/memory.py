@@ -39,7 +39,7 @@ def carry_bytes(trainer: Any, hp: HParams) -> int:
 def available_bytes(limit_gb: float | None) -> int:
     if limit_gb is not None:
         return int(limit_gb * 2**30)
-    stats = jax.devices()[0].memory_stats() or {}
+    stats = jax.local_devices()[0].memory_stats() or {}  # this process's (of a sweep over several)
     if "bytes_limit" in stats:
         return int(0.9 * (stats["bytes_limit"] - stats.get("bytes_in_use", 0)))
     return int(0.7 * os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES"))

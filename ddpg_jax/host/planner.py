@@ -8,22 +8,26 @@ warm-started from the previous plan shifted by one step, `iterations_per_step` i
 control step (after `initial_iterations` at the first), many episodes at once with `vmap`.
 
 Public: `plan_returns`, `plan_with_timing`, `compiled_episodes`, `initial_states`, `random_returns`,
-`plan_anchors`, `anchor_record`, `ANCHORS_FORMAT`.
+`plan_anchors`, `anchor_record`, `write_anchors` (the `plan` command), `describe`, `ANCHORS_FORMAT`.
 """
 
 from __future__ import annotations
 
 import functools
+import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+import envs
 from ddpg_jax.config import ConfigError
 from ddpg_jax.control.costs import PlanSettings, settings_for, task_problem
 from ddpg_jax.control.mpc import mpc
+from ddpg_jax.host.rundir import write_json
 
 ANCHORS_FORMAT = "ddpg-jax/anchors/1"
 
@@ -174,3 +178,35 @@ def anchor_record(env, settings: PlanSettings, steps: int, returns, timing: dict
         "backend": jax.default_backend(),
         "jax": jax.__version__,
     }
+
+
+def write_anchors(
+    env_name: str, episodes: int, random_episodes: int, out: str | Path, *, steps: int | None, seed: int
+) -> tuple[dict[str, Any], Path]:
+    """`ddpg-jax plan`: the planner's and the random policy's returns on `env_name`, written to
+    OUT/anchors.json. Returns (the task's record, that path); bad input raises `ConfigError`."""
+    if episodes < 1 or random_episodes < 1:
+        raise ConfigError(f"episodes={episodes}, random_episodes={random_episodes}; expected >= 1")
+    if steps is not None and steps < 1:
+        raise ConfigError(f"steps={steps}; expected >= 1")
+    try:
+        env = envs.make(env_name)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    print(f"{env.spec.name}: compiling the iLQG planner for {episodes} episodes …", file=sys.stderr)
+    record = plan_anchors(env, episodes, jax.random.key(seed), random_episodes=random_episodes, steps=steps)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "anchors.json"
+    write_json(path, {"format": ANCHORS_FORMAT, "tasks": {env.spec.name: record}})
+    return record, path
+
+
+def describe(record: dict[str, Any]) -> str:
+    """One line of an anchor record: both returns, the episode length and the planner's speed."""
+    p, r = record["planner"], record["random"]
+    return (
+        f"{record['env']}: iLQG {p['mean']:.1f} ± {p['std']:.1f} ({p['episodes']} episodes), random "
+        f"{r['mean']:.1f} ± {r['std']:.1f} ({r['episodes']}), {record['episode_steps']} steps, "
+        f"{p['wall_seconds_per_control_step'] * 1e3:.1f} ms per control step on {record['device']}"
+    )

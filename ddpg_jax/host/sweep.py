@@ -5,7 +5,9 @@ become one run axis of one compiled program. Keys of the static `Config` or `MBC
 loop lengths, program switches) change the program: each of their combinations is a separate
 compile, run one after another, each still vmapped over its seeds and traced values. The run axis
 is split into groups that fit in memory (`host.memory`) and, with several devices, sharded over
-them (`host.driver`). The sweep directory's layout is `host.rundir`'s.
+them (`host.driver`) — over several processes too (`host.distributed`): then process 0 writes the
+plan (sweep.json, every run's config.json) and index.json, each process the records of its own runs.
+The sweep directory's layout is `host.rundir`'s.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from typing import Any
 import jax
 
 from ddpg_jax.config import Config, ConfigError, MBConfig, validate
-from ddpg_jax.host import driver, memory, rundir
+from ddpg_jax.host import distributed, driver, memory, rundir
 from ddpg_jax.host.checkpoint import has_checkpoint, latest_env_steps
 from ddpg_jax.host.overrides import apply_sets, combos, label_of, parse_grid, split_static
 from ddpg_jax.host.presets import make_preset
@@ -66,7 +68,14 @@ def run_sweep(
             points.append((t_point, hp))
         env_ = driver.make_env(cfg)
         plan.append((s_point, cfg, mb, points, env_, driver.build_trainer(cfg, env_, mb)))
-    out = driver.prepare_dir(out, overwrite=overwrite)
+    distributed.check_same({k: v for k, v in (record or {}).items() if k != "cluster"})
+    main = distributed.is_main()
+    if Path(out).exists() and any(Path(out).iterdir()) and not overwrite:  # every process refuses alike
+        raise ConfigError(f"{out} already holds a run; pass --overwrite to replace it")
+    if main:
+        driver.prepare_dir(out, overwrite=overwrite)
+    distributed.barrier("sweep directory")
+    out = Path(out)
     sweep_record: dict[str, Any] = {"args": record or {}, "groups": []}
     index = []
     versions = driver.versions()
@@ -77,20 +86,23 @@ def run_sweep(
             label = label_of(point)
             for seed in range(seeds):
                 spec = driver.RunSpec(seed=seed, hp=hp, out=rundir.run_dir_of(out, label, seed))
-                spec.out.mkdir(parents=True)
-                sweep = {"label": label, "point": point}
-                rundir.write_config(
-                    spec.out, cfg, hp, seed, mb=mb, sweep=sweep, versions=versions, spec=env_.spec
-                )
+                if main:
+                    spec.out.mkdir(parents=True)
+                    sweep = {"label": label, "point": point}
+                    rundir.write_config(
+                        spec.out, cfg, hp, seed, mb=mb, sweep=sweep, versions=versions, spec=env_.spec
+                    )
                 runs.append(spec)
+        distributed.barrier("run directories")
         per_run = memory.bytes_per_run(cfg, env_.spec.obs_dim, env_.spec.act_dim, episode_length(cfg, env_))
         if mb is not None:  # B, B_old, the model, R_f and the NN's data ring on top of the plain carry
             hp0 = points[0][1]
             per_run += memory.carry_bytes(trainer, hp0) - memory.carry_bytes(
                 driver.build_trainer(cfg, env_), hp0
             )
-        devices = len(jax.devices())
-        available = memory.available_bytes(memory_limit_gb)
+        devices = len(jax.devices())  # every process's
+        # this process's memory (a device's, or the host's on CPU), as much again on every process
+        available = memory.available_bytes(memory_limit_gb) * jax.process_count()
         sizes = memory.group_sizes(len(runs), per_run, available, devices, driver.min_runs_per_device())
         width = max(sizes)
         start = 0
@@ -107,7 +119,8 @@ def run_sweep(
                     "runs": [str(r.out.relative_to(out)) for r in members],
                 }
             )
-            rundir.write_sweep(out, sweep_record)
+            if main:
+                rundir.write_sweep(out, sweep_record)
             summaries, _ = driver.drive(
                 cfg,
                 env_,
@@ -127,8 +140,22 @@ def run_sweep(
                         "summary": s,
                     }
                 )
-            rundir.write_index(out, index)
+            distributed.barrier("group done")
+            if main:
+                _check_shared(out, members)
+                rundir.write_index(out, index)
     return {"dir": str(out), "runs": len(index), "groups": len(sweep_record["groups"]), "index": index}
+
+
+def _check_shared(out: Path, runs: list[driver.RunSpec]) -> None:
+    """Process 0 must see every run's summary.json, including those other processes wrote: the
+    sweep directory has to be on a file system they all share."""
+    missing = [str(r.out.relative_to(out)) for r in runs if not (r.out / rundir.SUMMARY).exists()]
+    if missing:
+        raise ConfigError(
+            f"process 0 cannot see {len(missing)} run record(s) the other processes wrote (e.g. "
+            f"{missing[0]}): {out} must be on a file system every process shares"
+        )
 
 
 # Resume ------------------------------------------------------------------------------------------
@@ -165,6 +192,8 @@ def resume(
     root = Path(root)
     if rundir.is_sweep_dir(root):
         return _resume_sweep(root, total_steps, progress, program_cache)
+    if distributed.multi():
+        raise ConfigError(f"{root} is a run of `train`: only a sweep resumes over several processes")
     if not (root / rundir.CONFIG).exists():
         raise ConfigError(f"{root} is neither a run nor a sweep directory (no config.json / sweep.json)")
     if not has_checkpoint(root):
@@ -197,10 +226,12 @@ def _resume_sweep(root: Path, total_steps: int | None, progress: bool, program_c
         cfg = _check_total(gdir, recs[0].cfg, total_steps)
         validate(cfg, recs[0].hp)
         planned.append((group, recs, cfg))
+    distributed.check_same({"dir": str(root.resolve()), "total_steps": total_steps})
+    main = distributed.is_main()
     index = {entry["dir"]: entry for entry in rundir.read_index(root)}
     summaries = []
     for group, recs, cfg in planned:
-        if cfg.total_steps != recs[0].cfg.total_steps:
+        if cfg.total_steps != recs[0].cfg.total_steps and main:
             for rel in group["runs"]:
                 rundir.set_total_steps(root / rel, cfg.total_steps)
         runs = [driver.RunSpec(r.seed, r.hp, root / rel) for r, rel in zip(recs, group["runs"], strict=True)]
@@ -220,5 +251,8 @@ def _resume_sweep(root: Path, total_steps: int | None, progress: bool, program_c
             label = (r.sweep or {}).get("label", Path(rel).parent.name)
             index[rel] = {"label": label, "seed": r.seed, "dir": rel, "summary": s}
         summaries += group_summaries
-        rundir.write_index(root, list(index.values()))
+        distributed.barrier("group done")
+        if main:
+            _check_shared(root, runs)
+            rundir.write_index(root, list(index.values()))
     return {"sweep": True, "summaries": summaries}

@@ -1,0 +1,155 @@
+"""Sweeps over several processes on 127.0.0.1 (issue #21): two processes of two forced CPU devices
+each against one process of four, resume, and the faults — a process that dies, one that never
+joins, processes started with different arguments."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from ddpg_jax import cli
+
+CHILD = Path(__file__).with_name("child.py")
+SMALL = [
+    "num_envs=8",
+    "batch_size=64",
+    "replay_capacity=4096",
+    "warmup_steps=256",
+    "updates_per_step=2",
+    "actor_hidden=32,32",
+    "critic_hidden=32,32",
+    "norm=none",
+    "noise=gaussian",
+    "eval_every=256",
+    "eval_episodes=4",
+    "checkpoint_every=1",
+    "episode_length=1",
+]
+SETS = [x for item in SMALL for x in ("--set", item)]
+CLOCKS = ("charts/SPS", "charts/wall_seconds")
+SEEDS = 6  # 8 runs wide over 4 devices: process 0 holds seeds 0-3, process 1 seeds 4-5 and the padding
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start(argv, devices=2, probe="obs"):
+    env = {
+        **os.environ,
+        "JAX_PLATFORMS": "cpu",
+        "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}",
+    }
+    spec = json.dumps({"probe": probe, "argv": argv})
+    return subprocess.Popen(
+        [sys.executable, str(CHILD), spec], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env
+    )
+
+
+def cluster(argv, n=2, port=None, **kw):
+    """`argv` in n processes joined at 127.0.0.1:port."""
+    port = port or free_port()
+    flags = ["--coordinator", f"127.0.0.1:{port}", "--num-processes", str(n)]
+    return [start([*argv, *flags, "--process-id", str(i)], **kw) for i in range(n)]
+
+
+def finish(procs, timeout=300):
+    outs = []
+    for p in procs:
+        out, err = p.communicate(timeout=timeout)
+        outs.append((p.returncode, out.decode(), err.decode()))
+    return outs
+
+
+def ok(outs):
+    for code, _, err in outs:
+        assert code == 0, err[-3000:]
+
+
+def lines(run_dir):
+    text = (Path(run_dir) / "metrics.jsonl").read_text().splitlines()
+    return [{k: v for k, v in json.loads(x).items() if k not in CLOCKS} for x in text]
+
+
+def sweep_argv(out, total):
+    return ["sweep", "--env", "probe", "--seeds", str(SEEDS), "--no-progress", "--out", str(out), *SETS] + [
+        "--set",
+        f"total_steps={total}",
+    ]
+
+
+def test_two_processes_equal_one_and_resume_equals_uninterrupted(tmp_path):
+    one = start(sweep_argv(tmp_path / "one", 768), devices=4)
+    ok(finish([one]))
+    ok(finish(cluster(sweep_argv(tmp_path / "two", 768))))
+    ok(finish(cluster(sweep_argv(tmp_path / "part", 512))))
+    ok(finish(cluster(["resume", str(tmp_path / "part"), "--total-steps", "768", "--no-progress"])))
+    for name in ("two", "part"):
+        index = json.loads((tmp_path / name / "index.json").read_text())
+        assert sorted(e["seed"] for e in index) == list(range(SEEDS))  # every seed once, by process 0
+        for seed in range(SEEDS):
+            run = tmp_path / name / "runs" / "base" / f"seed_{seed}"
+            # the same program over the same four devices: every metric bitwise, each chunk once
+            assert lines(run) == lines(tmp_path / "one" / "runs" / "base" / f"seed_{seed}"), (name, seed)
+            assert json.loads((run / "summary.json").read_text())["env_steps"] == 768
+
+
+def test_a_process_that_dies_stops_the_other_with_one_line(tmp_path):
+    out = tmp_path / "killed"
+    procs = cluster(sweep_argv(out, 20_000))  # 78 chunks of 256 env steps, a checkpoint after each
+    deadline = time.time() + 240
+    first = out / "runs" / "base" / "seed_0" / "metrics.jsonl"  # written by process 0 after a chunk
+    while not (first.exists() and first.read_text()):
+        assert procs[0].poll() is None and time.time() < deadline, procs[0].communicate()[1].decode()[-2000:]
+        time.sleep(0.2)
+    procs[1].kill()
+    t = time.time()
+    code, _, err = finish(procs[:1], timeout=120)[0]
+    assert code == 1 and time.time() - t < 120
+    assert "ddpg-jax: stopped: a process of the sweep went away" in err, err[-3000:]
+    procs[1].wait()
+    # a relaunch of both resumes from the last checkpoint
+    ok(finish(cluster(["resume", str(out), "--no-progress"])))
+    for seed in (0, 5):  # one run of each process: every chunk once
+        steps = [x["step"] for x in lines(out / "runs" / "base" / f"seed_{seed}")]
+        assert steps == [256 + 256 * (c + 1) for c in range(78)]
+
+
+def test_a_process_that_never_joins_and_mismatched_arguments(tmp_path):
+    port = free_port()
+    alone = start([*sweep_argv(tmp_path / "a", 512), "--coordinator", f"127.0.0.1:{port}"] + [
+        "--num-processes", "2", "--process-id", "0", "--join-timeout", "5",
+    ])  # fmt: skip
+    code, _, err = finish([alone], timeout=120)[0]
+    assert code == 1 and "ddpg-jax: stopped: the sweep's processes did not all join" in err
+    port = free_port()
+    a = start([*sweep_argv(tmp_path / "b", 512), "--coordinator", f"127.0.0.1:{port}"] + [
+        "--num-processes", "2", "--process-id", "0",
+    ])  # fmt: skip
+    b = start([*sweep_argv(tmp_path / "b", 768), "--coordinator", f"127.0.0.1:{port}"] + [
+        "--num-processes", "2", "--process-id", "1",
+    ])  # fmt: skip
+    for code, _, err in finish([a, b]):
+        assert code == 2 and "was started with other arguments than process(es)" in err, err[-2000:]
+
+
+@pytest.mark.parametrize(
+    "flags, needle",
+    [
+        (["--coordinator", "127.0.0.1:1"], "go together"),
+        (["--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"], "--process-id=2"),
+        (["--coordinator", "localhost", "--num-processes", "2", "--process-id", "0"], "HOST:PORT"),
+    ],
+)
+def test_bad_cluster_flags_exit_2(flags, needle, capsys, tmp_path):
+    assert cli.main([*sweep_argv(tmp_path / "s", 512), *flags]) == 2
+    assert needle in capsys.readouterr().err
