@@ -13,12 +13,15 @@ per chunk is then split:
 - checkpoints are written by all of them together (orbax's multi-process checkpointing: each
   process its shards, process 0 the metadata) into the shared output directory.
 
-Faults: a process that never joins makes `initialize` fail after `join_timeout` seconds; one that
-dies makes the others' next collective fail (the connection closes); both end the process with one
-line and exit code 1 (`DistributedError`), without waiting on the runtime's shutdown barrier.
+Faults: the processes first meet in the sweep directory's parent (`rendezvous`), so one that never
+comes makes the others fail after `join_timeout` seconds; one that dies makes the others' next
+collective fail (the connection closes: after each chunk, or in orbax's barrier of a save); both
+end the process with one line and exit code 1 (`DistributedError`), without waiting on the
+runtime's shutdown barrier. Different arguments are refused at start (`check_same`, exit 2).
 
-Without flags, a SLURM job step of several tasks (`SLURM_NTASKS` > 1) initialises from SLURM's
-environment (JAX's own cluster detection); otherwise the process runs alone and nothing here acts.
+Without flags, a SLURM job step of several tasks (`srun`: `SLURM_STEP_NUM_TASKS` > 1) initialises
+from SLURM's environment (JAX's own cluster detection); otherwise the process runs alone and
+nothing here acts.
 """
 
 from __future__ import annotations
@@ -63,7 +66,7 @@ def wanted(cluster: ClusterArgs | None) -> bool:
     given = cluster is not None and any(
         v is not None for v in (cluster.coordinator, cluster.num_processes, cluster.process_id)
     )
-    return given or int(os.environ.get("SLURM_NTASKS", "1")) > 1
+    return given or int(os.environ.get("SLURM_STEP_NUM_TASKS", "1")) > 1  # inside `srun` of several tasks
 
 
 def initialize(cluster: ClusterArgs | None, shared: str | Path | None = None) -> bool:
