@@ -132,7 +132,7 @@ class SweepArgs(Recipe):
 
 
 def cmd_sweep(args: SweepArgs) -> int:
-    distributed.initialize(args.cluster, args.out)  # before JAX's first computation
+    distributed.initialize(args.cluster, args.out, dataclasses.asdict(args))  # before JAX computes
     sets = list(args.set) + ([f"total_steps={args.total_steps}"] if args.total_steps is not None else [])
     result = sweep.run_sweep(
         env=args.env,
@@ -178,7 +178,7 @@ class ResumeArgs:
 
 
 def cmd_resume(args: ResumeArgs) -> int:
-    distributed.initialize(args.cluster, args.dir)
+    distributed.initialize(args.cluster, args.dir, dataclasses.asdict(args))
     result = sweep.resume(
         args.dir,
         total_steps=args.total_steps,

@@ -69,14 +69,17 @@ def wanted(cluster: ClusterArgs | None) -> bool:
     return given or int(os.environ.get("SLURM_STEP_NUM_TASKS", "1")) > 1  # inside `srun` of several tasks
 
 
-def initialize(cluster: ClusterArgs | None, shared: str | Path | None = None) -> bool:
+def initialize(
+    cluster: ClusterArgs | None, shared: str | Path | None = None, record: dict[str, Any] | None = None
+) -> bool:
     """Join the sweep's processes into one JAX runtime; False (nothing done) for a lone process.
 
     Must run before JAX's first computation. With `shared` (the sweep directory, on the file system
     every process shares), the processes first meet there (`rendezvous`), so that one that never
     comes is reported in one line rather than by the runtime, which aborts the waiting process.
-    Raises `ConfigError` for incomplete or inconsistent flags, `DistributedError` when the processes
-    do not all join within `join_timeout`."""
+    `record` (the command's arguments) must be the same on every process (`check_same`).
+    Raises `ConfigError` for incomplete or inconsistent flags or different arguments,
+    `DistributedError` when the processes do not all join within `join_timeout`."""
     if not wanted(cluster):
         return False
     cluster = cluster or ClusterArgs()
@@ -101,12 +104,15 @@ def initialize(cluster: ClusterArgs | None, shared: str | Path | None = None) ->
             coordinator_address=cluster.coordinator,
             num_processes=cluster.num_processes,
             process_id=cluster.process_id,
-            initialization_timeout=int(cluster.join_timeout),
+            initialization_timeout=max(1, int(cluster.join_timeout)),
         )
     except Exception as err:  # noqa: BLE001 - the runtime's errors are many and long: one line
         raise DistributedError(f"the sweep's processes did not all join: {_first_line(err)}") from None
     if met is not None and jax.process_index() == 0:  # everyone is in: the meeting place can go
         shutil.rmtree(met, ignore_errors=True)
+    if record is not None:  # before any work, so that every process refuses together
+        skip = {"cluster", "no_progress"}  # this process's own, or presentation only
+        check_same({k: v for k, v in record.items() if k not in skip})
     return True
 
 
@@ -114,7 +120,8 @@ def rendezvous(shared: Path, process_id: int, num_processes: int, timeout: float
     """Each process touches `<shared's parent>/.<name>.join/<id>` and waits until all of them have,
     within `timeout` seconds of its own start (older files are a previous launch's); returns that
     directory."""
-    where = shared.resolve().parent / f".{shared.name}.join"
+    shared = shared.resolve()
+    where = shared.parent / f".{shared.name}.join"
     where.mkdir(parents=True, exist_ok=True)
     start = time.time()
     (where / str(process_id)).write_text(str(os.getpid()))
@@ -139,8 +146,8 @@ def _fresh(path: Path, since: float) -> bool:
 
 
 def multi() -> bool:
-    """More than one process in this runtime."""
-    return jax.process_count() > 1
+    """More than one process in this runtime (without starting a backend when none was joined)."""
+    return jax.distributed.is_initialized() and jax.process_count() > 1
 
 
 def is_main() -> bool:
@@ -193,6 +200,32 @@ def check_same(record: dict[str, Any]) -> None:
         )
 
 
+def all_agree(ok: bool) -> list[int]:
+    """The processes for which `ok` is False (every process learns the same list)."""
+    if not multi():
+        return [] if ok else [0]
+    from jax.experimental import multihost_utils
+
+    try:
+        every = np.asarray(multihost_utils.process_allgather(np.asarray([ok], np.int32)))
+    except Exception as err:  # noqa: BLE001
+        raise DistributedError(f"a process of the sweep went away: {_first_line(err)}") from None
+    return [p for p in range(every.shape[0]) if not every[p].all()]
+
+
+def least(value: int) -> int:
+    """The smallest of every process's `value` (e.g. free memory: one plan for all of them)."""
+    if not multi():
+        return value
+    from jax.experimental import multihost_utils
+
+    try:
+        mib = np.asarray([value // 2**20], np.int32)  # int32: JAX's default integers (x64 off)
+        return int(np.min(np.asarray(multihost_utils.process_allgather(mib)))) * 2**20
+    except Exception as err:  # noqa: BLE001
+        raise DistributedError(f"a process of the sweep went away: {_first_line(err)}") from None
+
+
 def local_runs(sharding: Any, width: int) -> list[int]:
     """Indices on the run axis (of `width`) held by this process's devices under `sharding`
     (all of them without one)."""
@@ -238,12 +271,17 @@ def call(fn, *args, known: tuple[type[BaseException], ...] = ()) -> Any:
         exit_now(1)
 
 
+EXIT_GRACE_S = 3.0
 LOST_PEER = ("Gloo", "Connection closed by peer", "Connection reset by peer", "coordination service")
 """What the runtime's errors say when a peer process is gone."""
 
 
 def exit_now(code: int) -> None:
-    """Leave without the runtime's shutdown barrier, which waits for peers that may be gone."""
+    """Leave without the runtime's shutdown barrier, which waits for peers that may be gone.
+    Process 0 hosts the coordinator, whose end aborts the peers still running: it leaves last (a
+    moment after the others, which fail alike when the error is everyone's)."""
+    if multi() and is_main():
+        time.sleep(EXIT_GRACE_S)
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)

@@ -68,9 +68,8 @@ def run_sweep(
             points.append((t_point, hp))
         env_ = driver.make_env(cfg)
         plan.append((s_point, cfg, mb, points, env_, driver.build_trainer(cfg, env_, mb)))
-    distributed.check_same({k: v for k, v in (record or {}).items() if k != "cluster"})
     main = distributed.is_main()
-    if Path(out).exists() and any(Path(out).iterdir()) and not overwrite:  # every process refuses alike
+    if not overwrite and Path(out).exists() and any(Path(out).iterdir()):  # every process refuses alike
         raise ConfigError(f"{out} already holds a run; pass --overwrite to replace it")
     if main:
         driver.prepare_dir(out, overwrite=overwrite)
@@ -94,6 +93,7 @@ def run_sweep(
                     )
                 runs.append(spec)
         distributed.barrier("run directories")
+        _check_shared(out, runs, rundir.CONFIG)  # every process sees what process 0 wrote
         per_run = memory.bytes_per_run(cfg, env_.spec.obs_dim, env_.spec.act_dim, episode_length(cfg, env_))
         if mb is not None:  # B, B_old, the model, R_f and the NN's data ring on top of the plain carry
             hp0 = points[0][1]
@@ -101,8 +101,8 @@ def run_sweep(
                 driver.build_trainer(cfg, env_), hp0
             )
         devices = len(jax.devices())  # every process's
-        # this process's memory (a device's, or the host's on CPU), as much again on every process
-        available = memory.available_bytes(memory_limit_gb) * jax.process_count()
+        # the least of every process's memory (a device's, or the host's on CPU), as much on each
+        available = distributed.least(memory.available_bytes(memory_limit_gb)) * jax.process_count()
         sizes = memory.group_sizes(len(runs), per_run, available, devices, driver.min_runs_per_device())
         width = max(sizes)
         start = 0
@@ -141,20 +141,23 @@ def run_sweep(
                     }
                 )
             distributed.barrier("group done")
+            _check_shared(out, members, rundir.SUMMARY)  # and every process what the others wrote
             if main:
-                _check_shared(out, members)
                 rundir.write_index(out, index)
     return {"dir": str(out), "runs": len(index), "groups": len(sweep_record["groups"]), "index": index}
 
 
-def _check_shared(out: Path, runs: list[driver.RunSpec]) -> None:
-    """Process 0 must see every run's summary.json, including those other processes wrote: the
-    sweep directory has to be on a file system they all share."""
-    missing = [str(r.out.relative_to(out)) for r in runs if not (r.out / rundir.SUMMARY).exists()]
-    if missing:
+def _check_shared(out: Path, runs: list[driver.RunSpec], name: str) -> None:
+    """Every process must see every run's `name` (config.json: process 0 wrote it; summary.json: the
+    run's own process did): the sweep directory has to be on a file system they all share. Raises
+    `ConfigError` on every process together (no-op for a sweep of one process)."""
+    if not distributed.multi():
+        return
+    blind = distributed.all_agree(all((r.out / name).exists() for r in runs))
+    if blind:
         raise ConfigError(
-            f"process 0 cannot see {len(missing)} run record(s) the other processes wrote (e.g. "
-            f"{missing[0]}): {out} must be on a file system every process shares"
+            f"process(es) {blind} cannot see the {name} files of runs other processes wrote in {out}: "
+            "the sweep directory must be on a file system every process shares"
         )
 
 
@@ -226,7 +229,6 @@ def _resume_sweep(root: Path, total_steps: int | None, progress: bool, program_c
         cfg = _check_total(gdir, recs[0].cfg, total_steps)
         validate(cfg, recs[0].hp)
         planned.append((group, recs, cfg))
-    distributed.check_same({"dir": str(root.resolve()), "total_steps": total_steps})
     main = distributed.is_main()
     index = {entry["dir"]: entry for entry in rundir.read_index(root)}
     summaries = []
@@ -252,7 +254,7 @@ def _resume_sweep(root: Path, total_steps: int | None, progress: bool, program_c
             index[rel] = {"label": label, "seed": r.seed, "dir": rel, "summary": s}
         summaries += group_summaries
         distributed.barrier("group done")
+        _check_shared(root, runs, rundir.SUMMARY)
         if main:
-            _check_shared(root, runs)
             rundir.write_index(root, list(index.values()))
     return {"sweep": True, "summaries": summaries}
