@@ -62,7 +62,7 @@ class Checkpointer:
         # Every leaf restores onto this process's first device unless the caller gave a sharding:
         # without one, orbax would rebuild the saving machine's topology (a GPU checkpoint then
         # fails to load on a CPU with "Topology mismatch").
-        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
 
         def target_leaf(x):
             sharding = getattr(x, "sharding", None) or device
@@ -79,7 +79,7 @@ class Checkpointer:
         """Only the carry's top-level field `name` (e.g. "agent"), onto `abstract`'s structure and this
         process's first device; the rest of the carry (the replay, the envs) is not read."""
         step = self.manager.latest_step() if step is None else step
-        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
         target = {
             name: jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), abstract)
         }
