@@ -13,25 +13,12 @@ import time
 from pathlib import Path
 
 import pytest
+import test_sweep as sweep_tests
 
 from ddpg_jax import cli
 
 CHILD = Path(__file__).with_name("child.py")
-SMALL = [
-    "num_envs=8",
-    "batch_size=64",
-    "replay_capacity=4096",
-    "warmup_steps=256",
-    "updates_per_step=2",
-    "actor_hidden=32,32",
-    "critic_hidden=32,32",
-    "norm=none",
-    "noise=gaussian",
-    "eval_every=256",
-    "eval_episodes=4",
-    "checkpoint_every=1",
-    "episode_length=1",
-]
+SMALL = [x for x in sweep_tests.SMALL if not x.startswith("total_steps=")]  # each test sets its own
 SETS = [x for item in SMALL for x in ("--set", item)]
 CLOCKS = ("charts/SPS", "charts/wall_seconds")
 SEEDS = 6  # 8 runs wide over 4 devices: process 0 holds seeds 0-3, process 1 seeds 4-5 and the padding

@@ -12,11 +12,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import test_learning as learning
 from probes import Probe
+from test_train import GAMMA, probe_cfg  # the probe runs' config, shared
 
 from ddpg_jax import agents, ddpg, normalizer
 from ddpg_jax.agents import distributional
-from ddpg_jax.config import Config, ConfigError, HParams, validate
+from ddpg_jax.config import ConfigError, HParams, validate
 from ddpg_jax.host import rundir, sweep
 from ddpg_jax.host.driver import RunSpec, drive, make_env
 from ddpg_jax.host.overrides import apply_overrides
@@ -24,9 +26,6 @@ from ddpg_jax.host.policy import export_policy, load_policy
 from ddpg_jax.host.presets import make_preset
 from ddpg_jax.noise import NoiseParams, make_noise
 from ddpg_jax.train import make_train
-
-GAMMA = 0.9
-
 
 # --- the normaliser ---------------------------------------------------------------------------
 
@@ -104,30 +103,6 @@ def test_per_env_scales_lie_in_range_and_are_redrawn_only_at_episode_ends():
 
 
 # --- in the loop, on probes -----------------------------------------------------------------------
-
-
-def probe_cfg(**kw) -> tuple[Config, HParams]:
-    base = dict(
-        env="probe",
-        algo="ddpg",
-        total_steps=3_000,
-        num_envs=8,
-        batch_size=64,
-        replay_capacity=4_096,
-        warmup_steps=256,
-        updates_per_step=2,
-        actor_hidden=(32, 32),
-        critic_hidden=(32, 32),
-        norm="none",
-        noise="gaussian",
-        eval_every=1_000,
-        eval_episodes=4,
-    )
-    base.update(kw)
-    hp = HParams(
-        actor_lr=1e-3, critic_lr=3e-3, critic_weight_decay=0.0, gamma=GAMMA, tau=0.05, noise_sigma=0.3
-    )
-    return Config(**base), hp.as_arrays()
 
 
 def train(env, **kw):
@@ -290,18 +265,7 @@ def test_the_recipes_pieces_together_learn_cartpole_balance():
     policy scores about 160). Observation normalisation is left out: on this task, with its warm-up
     of 2 000 random steps, it learned worse (176.5 → 172.8); it is checked on the probes above."""
     cfg, hp = make_preset("fast", "cartpole_balance", "ddpg")
-    sets = [
-        "total_steps=30000",
-        "num_envs=16",
-        "updates_per_step=4",
-        "batch_size=128",
-        "actor_hidden=64,64",
-        "critic_hidden=64,64",
-        "warmup_steps=2000",
-        "eval_every=4000",
-        "eval_episodes=4",
-        "episode_length=250",
-        "replay_capacity=50000",
+    sets = learning.SMALL + [
         "n_step=3",
         "distributional=true",
         "num_atoms=51",

@@ -39,6 +39,7 @@ from typing import Any
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 
 from ddpg_jax.config import ConfigError
 
@@ -155,28 +156,30 @@ def is_main() -> bool:
     return jax.process_index() == 0
 
 
+def _collective(fn, *args, **kw) -> Any:
+    """`fn(*args, **kw)`, a collective of every process; a peer gone is one `DistributedError`."""
+    try:
+        return fn(*args, **kw)
+    except Exception as err:  # noqa: BLE001 - a peer died or hung up: the runtime's errors are long
+        raise DistributedError(f"a process of the sweep went away: {_first_line(err)}") from None
+
+
+def _every(x: np.ndarray) -> np.ndarray:
+    """Every process's `x`, stacked [P, ...] (on every process)."""
+    return np.asarray(_collective(multihost_utils.process_allgather, x))
+
+
 def gather(tree: Any) -> Any:
     """Every leaf of `tree` (global arrays, run axis first) as a host numpy array on every process."""
     if not multi():
         return jax.device_get(tree)
-    from jax.experimental import multihost_utils
-
-    try:
-        return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
-    except Exception as err:  # noqa: BLE001 - a peer died or hung up
-        raise DistributedError(f"a process of the sweep went away: {_first_line(err)}") from None
+    return jax.tree.map(np.asarray, _collective(multihost_utils.process_allgather, tree, tiled=True))
 
 
 def barrier(name: str) -> None:
     """Wait until every process got here (no-op alone)."""
-    if not multi():
-        return
-    from jax.experimental import multihost_utils
-
-    try:
-        multihost_utils.sync_global_devices(name)
-    except Exception as err:  # noqa: BLE001
-        raise DistributedError(f"a process of the sweep went away at {name}: {_first_line(err)}") from None
+    if multi():
+        _collective(multihost_utils.sync_global_devices, name)
 
 
 def check_same(record: dict[str, Any]) -> None:
@@ -186,12 +189,7 @@ def check_same(record: dict[str, Any]) -> None:
         return
     digest = hashlib.sha256(json.dumps(record, sort_keys=True, default=str).encode()).digest()
     mine = np.frombuffer(digest, np.uint8)
-    from jax.experimental import multihost_utils
-
-    try:
-        every = np.asarray(multihost_utils.process_allgather(mine))  # [P, 32]
-    except Exception as err:  # noqa: BLE001
-        raise DistributedError(f"a process of the sweep went away: {_first_line(err)}") from None
+    every = _every(mine)  # [P, 32]
     differ = [p for p in range(every.shape[0]) if not np.array_equal(every[p], mine)]
     if differ:
         raise ConfigError(
@@ -204,12 +202,7 @@ def all_agree(ok: bool) -> list[int]:
     """The processes for which `ok` is False (every process learns the same list)."""
     if not multi():
         return [] if ok else [0]
-    from jax.experimental import multihost_utils
-
-    try:
-        every = np.asarray(multihost_utils.process_allgather(np.asarray([ok], np.int32)))
-    except Exception as err:  # noqa: BLE001
-        raise DistributedError(f"a process of the sweep went away: {_first_line(err)}") from None
+    every = _every(np.asarray([ok], np.int32))
     return [p for p in range(every.shape[0]) if not every[p].all()]
 
 
@@ -217,13 +210,8 @@ def least(value: int) -> int:
     """The smallest of every process's `value` (e.g. free memory: one plan for all of them)."""
     if not multi():
         return value
-    from jax.experimental import multihost_utils
-
-    try:
-        mib = np.asarray([value // 2**20], np.int32)  # int32: JAX's default integers (x64 off)
-        return int(np.min(np.asarray(multihost_utils.process_allgather(mib)))) * 2**20
-    except Exception as err:  # noqa: BLE001
-        raise DistributedError(f"a process of the sweep went away: {_first_line(err)}") from None
+    mib = np.asarray([value // 2**20], np.int32)  # int32: JAX's default integers (x64 off)
+    return int(np.min(_every(mib))) * 2**20
 
 
 def local_runs(sharding: Any, width: int) -> list[int]:
