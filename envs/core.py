@@ -170,10 +170,15 @@ def check_action(action: jax.Array, act_dim: int) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class Env:
-    """An auto-resetting environment over a `Model`; `reset` and `step` are pure and vmappable."""
+    """An auto-resetting environment over a `Model`; `reset` and `step` are pure and vmappable.
+
+    `physics` is the task's `envs.physics.Physics` (its MJX model and the layout of x) where the
+    backend has one (Playground, own MJCF), for the renderer (`envs.render`); None for Brax.
+    """
 
     spec: EnvSpec
     model: Model
+    physics: Any = dataclasses.field(default=None, compare=False)
 
     def reset(self, key: jax.Array) -> EnvState:
         """Starts an episode: `x = model.init(init_key)`, `obs = model.observe(x)`, t = 0."""

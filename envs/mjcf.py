@@ -71,4 +71,4 @@ def make_env(
     spec = EnvSpec(
         name, int(obs_shape[0]), int(mj_model.nu), int(episode_length), float(ctrl_dt), source="mjcf"
     )
-    return Env(spec=spec, model=model)
+    return Env(spec=spec, model=model, physics=physics)

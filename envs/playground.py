@@ -133,4 +133,4 @@ def make(task: str, name: str, **overrides: Any) -> Env:
         dt=float(loaded.dt) * repeat,
         source="playground",
     )
-    return Env(spec=spec, model=model)
+    return Env(spec=spec, model=model, physics=physics)

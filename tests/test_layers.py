@@ -11,7 +11,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "ddpg_jax"
 
-CORE = {"types", "config", "networks", "normalizer", "optim", "replay", "noise", "train"}
+CORE = {"types", "config", "networks", "normalizer", "optim", "replay", "flat_replay", "noise", "train"}
 FACADES = {"ddpg_jax", "ddpg_jax.ilqg", "ddpg_jax.dynamics"}
 
 
