@@ -65,7 +65,7 @@ ALLOWED = {
     "control": {"core", "control"},
     "model_based": {"core", "agents", "control", "model_based"},
     "host": {"core", "agents", "control", "model_based", "host"},
-    "cli": {"core", "agents", "control", "model_based", "host"},
+    "cli": {"core", "agents", "control", "model_based", "host", "cli"},
     "facade": {"core", "agents", "control", "model_based", "host", "facade"},
 }
 
@@ -135,6 +135,6 @@ def test_envs_know_nothing_of_the_trainer():
 
 
 def test_no_file_over_the_size_budget():
-    # One concept a file: none over ~400 lines (cli.py holds every command's arguments).
+    # One concept a file: none over ~400 lines (the CLI is split by kind of command).
     sizes = {m: len(p.read_text().splitlines()) for m, p in MODULES.items()}
     assert {m: n for m, n in sizes.items() if n > 420} == {}
