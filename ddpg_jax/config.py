@@ -106,6 +106,13 @@ class Config:
     """0: one scale for all envs (`HParams.noise_sigma`); see noise_sigma_min."""
     bf16: bool = False
     """DDPG/TD3: the networks' matrix products on bfloat16 inputs with float32 accumulation."""
+    pixels: bool = False
+    """DDPG/TD3 from pixels (`envs.pixels`): observations are `frames` stacked RGB renders, uint8,
+    one per repeated control step; actor and critic each have the paper's conv encoder."""
+    pixel_size: int = 64
+    """Pixels: height and width of each rendered frame."""
+    frames: int = 3
+    """Pixels: the action repeat and the frames stacked per observation (the paper's 3)."""
 
     def __post_init__(self) -> None:
         _check_choices(self, algo=ALGOS, norm=NORMS, noise=NOISES)
@@ -124,6 +131,11 @@ class Config:
     def num_chunks(self) -> int:
         learn_iters = max(0, math.ceil(self.total_steps / self.num_envs) - self.warmup_iterations)
         return max(1, math.ceil(learn_iters / self.steps_per_chunk))
+
+    @property
+    def image_shape(self) -> tuple[int, ...]:
+        """(H, W, 3·frames) of pixel observations, or () for state observations."""
+        return (self.pixel_size, self.pixel_size, 3 * self.frames) if self.pixels else ()
 
     @property
     def noise_sigma_range(self) -> tuple[float, float] | None:
@@ -296,6 +308,14 @@ def validate(cfg: Config, hp: HParams) -> None:
         raise ConfigError(f"noise_sigma_max={cfg.noise_sigma_max}; must be >= 0 (0: off)")
     if cfg.noise_sigma_min != 0 and cfg.noise_sigma_max == 0:
         raise ConfigError(f"noise_sigma_min={cfg.noise_sigma_min} needs noise_sigma_max > 0 (0: off)")
+    if cfg.pixels and cfg.algo == "naf":
+        raise ConfigError("pixels=True applies to ddpg and td3, not algo=naf")
+    if cfg.pixels and cfg.obs_norm:
+        raise ConfigError("obs_norm=True applies to state observations, not pixels")
+    if cfg.pixels and not 16 <= cfg.pixel_size <= 512:
+        raise ConfigError(f"pixel_size={cfg.pixel_size}; must be in [16, 512]")
+    if cfg.pixels and cfg.frames < 1:
+        raise ConfigError(f"frames={cfg.frames}; must be >= 1")
     values = {k: np.asarray(v) for k, v in hp._asdict().items()}
     for k, v in values.items():
         if not np.all(np.isfinite(v)):

@@ -12,6 +12,10 @@
 
 Batch norm runs on batch statistics when `train=True` (gradient steps) and on running averages when
 `train=False` (acting, targets, evaluation).
+
+From pixels (`image_shape` = (H, W, C), obs [..., H·W·C] uint8): actor and critic each put the
+image through their own `Encoder` (the paper's three convolutional layers of 32 filters, the first
+with stride 2) and run the towers above on its flattened output, as on a state vector.
 """
 
 from __future__ import annotations
@@ -60,6 +64,57 @@ class Dense(nn.Module):
         return x @ kernel + bias
 
 
+class Conv(nn.Module):
+    """A VALID convolution of `size`×`size` kernels as one matrix product over the image's patches
+    (im2col), with the paper's U[-1/√f, 1/√f] initialisation (f = size²·C). XLA on the CPU runs a
+    convolution inside a loop (the training scan) 5-10× slower than outside; a dot it runs at full
+    speed. Same numbers as `lax.conv_general_dilated` (tests/test_pixels.py).
+    x [B, H, W, C] -> [B, (H - size) // stride + 1, (W - size) // stride + 1, features]."""
+
+    features: int
+    size: int = 3
+    stride: int = 1
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        k, s = self.size, self.stride
+        fan_in = k * k * x.shape[-1]
+        kernel = self.param("kernel", fan_in_uniform(1.0 / fan_in**0.5), (k, k, x.shape[-1], self.features))
+        bias = self.param("bias", fan_in_uniform(1.0 / fan_in**0.5), (self.features,))
+        rows, cols = (x.shape[1] - k) // s + 1, (x.shape[2] - k) // s + 1
+        patches = [
+            x[:, i : i + s * (rows - 1) + 1 : s, j : j + s * (cols - 1) + 1 : s]
+            for i in range(k)
+            for j in range(k)
+        ]
+        return jnp.concatenate(patches, -1) @ kernel.reshape(fan_in, self.features) + bias
+
+
+class Encoder(nn.Module):
+    """The DDPG paper's pixel encoder (§7): 3 convolutions of 32 filters with ReLU, stride 2 on the
+    first, no pooling; 3×3 kernels, VALID padding (the paper gives no size). Pixels are scaled to
+    [0, 1]. obs [..., H·W·C] uint8 -> features [..., F] float32 (64×64: F = 27·27·32)."""
+
+    image_shape: tuple[int, int, int]
+    filters: int = 32
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        batch = obs.shape[:-1]
+        x = obs.reshape(-1, *self.image_shape).astype(jnp.float32) / 255.0
+        for i, stride in enumerate((2, 1, 1)):
+            x = nn.relu(Conv(self.filters, 3, stride, name=f"conv_{i}")(x))
+        return x.reshape(*batch, -1)
+
+
+def encode(module: nn.Module, obs: jax.Array) -> jax.Array:
+    """obs through `module`'s encoder when it sees images (`image_shape`), else unchanged; call
+    inside `module`'s compact `__call__` (the encoder is its submodule "encoder")."""
+    if not module.image_shape:
+        return obs
+    return Encoder(tuple(module.image_shape), name="encoder")(obs)
+
+
 def make_norm(kind: str, train: bool, name: str) -> nn.Module | None:
     if kind == "batch":
         # momentum 0.99 ≈ the running averages of the paper's reference implementations.
@@ -105,13 +160,15 @@ class Actor(nn.Module):
 
     With `obs_norm`, the observation is first normalised by running statistics read from the
     variable collection "obs_norm" ({"mean": [O], "var": [O]}; `normalizer.normalize`): how a
-    policy trained with `Config.obs_norm` is exported (`agents.normalized`)."""
+    policy trained with `Config.obs_norm` is exported (`agents.normalized`). With `image_shape`,
+    s is `Encoder`'s features of the image."""
 
     act_dim: int
     hidden: tuple[int, ...] = (400, 300)
     norm: str = "batch"
     bf16: bool = False
     obs_norm: bool = False
+    image_shape: tuple[int, ...] = ()
 
     @nn.compact
     def __call__(self, obs: jax.Array, train: bool = False) -> jax.Array:
@@ -120,7 +177,7 @@ class Actor(nn.Module):
             mean = self.variable("obs_norm", "mean", jnp.zeros, size).value
             var = self.variable("obs_norm", "var", jnp.ones, size).value
             obs = normalizer.normalize(normalizer.RunningStats(mean, var, jnp.ones(())), obs)
-        return jnp.tanh(mlp(obs, self.act_dim, self.hidden, self.norm, train, self.bf16))
+        return jnp.tanh(mlp(encode(self, obs), self.act_dim, self.hidden, self.norm, train, self.bf16))
 
 
 class Critic(nn.Module):
@@ -128,17 +185,19 @@ class Critic(nn.Module):
     (a distributional critic over a fixed support, `agents.distributional`).
 
     The action joins at the second hidden layer; with `norm="batch"` only the layers before it are
-    batch-normalised (the state input and the first hidden layer), as in the paper.
+    batch-normalised (the state input and the first hidden layer), as in the paper. With
+    `image_shape`, the state is `Encoder`'s features of the image.
     """
 
     hidden: tuple[int, ...] = (400, 300)
     norm: str = "batch"
     atoms: int = 0
     bf16: bool = False
+    image_shape: tuple[int, ...] = ()
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array, train: bool = False) -> jax.Array:
-        x = obs
+        x = encode(self, obs)
         if self.norm == "batch":
             x = make_norm("batch", train, "bn_in")(x)
         x = Dense(self.hidden[0], bf16=self.bf16, name="dense_0")(x)

@@ -91,26 +91,27 @@ def side_ring_slots(rows: int, episode_length: int) -> int:
     return -(-rows // episode_length) + 1
 
 
-def bytes_per_transition(obs_dim: int, act_dim: int, episode_length: int) -> float:
+def bytes_per_transition(obs_dim: int, act_dim: int, episode_length: int, obs_bytes: int = 4) -> float:
     """Approximate device bytes per stored transition of `make_replay`'s buffer.
 
-    Per (row, env): obs O, action A, reward and discount as float32, one int32 side-ring index;
-    the side ring adds `K·O` float32 per env over R rows, K/R ≈ 1/episode_length:
+    Per (row, env): obs O of b = `obs_bytes` each, action A, reward and discount as float32, one
+    int32 side-ring index; the side ring adds `K·O` obs per env over R rows, K/R ≈ 1/episode_length:
 
-        bytes ≈ 4·(O + A + 2) + 4 + 4·O / episode_length
+        bytes ≈ b·O + 4·(A + 2) + 4 + b·O / episode_length
 
-    (versus 4·(2·O + A + 2) for a buffer that stores next_obs too).
+    (versus 2·b·O + 4·(A + 2) for a buffer that stores next_obs too). Pixels: b = 1 (uint8).
 
     Args:
         obs_dim: O.
         act_dim: A.
         episode_length: the env's time limit L.
+        obs_bytes: b, bytes per observation entry (4: float32, 1: uint8 frames).
 
     Returns:
         Bytes per transition, a float (the side ring's share is amortised).
     """
-    _check_positive(obs_dim=obs_dim, act_dim=act_dim, episode_length=episode_length)
-    return float(_F32_BYTES * (obs_dim + act_dim + 2) + 4 + _F32_BYTES * obs_dim / episode_length)
+    _check_positive(obs_dim=obs_dim, act_dim=act_dim, episode_length=episode_length, obs_bytes=obs_bytes)
+    return float(obs_bytes * obs_dim + _F32_BYTES * (act_dim + 2) + 4 + obs_bytes * obs_dim / episode_length)
 
 
 def make_replay(
@@ -122,6 +123,7 @@ def make_replay(
     episode_length: int,
     *,
     n_step: int = 1,
+    obs_dtype: jnp.dtype = jnp.float32,
 ) -> Replay:
     """The trainer's time-major ring buffer, storing each observation once.
 
@@ -166,10 +168,11 @@ def make_replay(
         batch_size: B, transitions per `sample`; at most capacity.
         episode_length: L, the env's time limit (sizes the truncation side ring).
         n_step: n, rewards summed per transition; 1 (the default) is the plain 1-step buffer.
+        obs_dtype: storage of observations (and of the side ring): float32, or uint8 for pixels.
 
     Returns:
         `Replay(init, add, sample, size, get)`; see `Replay`. All are jittable, vmappable over the
-        state (and key), and usable inside `lax.scan`. Storage is float32.
+        state (and key), and usable inside `lax.scan`. Storage is float32 but for obs (`obs_dtype`).
 
     Raises:
         ValueError: on a non-positive size, capacity < 2·num_envs or batch_size > capacity;
@@ -196,12 +199,12 @@ def make_replay(
 
     def init() -> ReplayState:
         return ReplayState(
-            obs=jnp.zeros((rows, n_envs, obs_dim), f32),
+            obs=jnp.zeros((rows, n_envs, obs_dim), obs_dtype),
             action=jnp.zeros((rows, n_envs, act_dim), f32),
             reward=jnp.zeros((rows, n_envs), f32),
             discount=jnp.zeros((rows, n_envs), f32),
             final_slot=jnp.full((rows, n_envs), -1, i32),
-            final_obs=jnp.zeros((slots, n_envs, obs_dim), f32),
+            final_obs=jnp.zeros((slots, n_envs, obs_dim), obs_dtype),
             final_next=jnp.zeros((n_envs,), i32),
             insert=jnp.zeros((), i32),
             filled=jnp.zeros((), i32),
@@ -226,7 +229,8 @@ def make_replay(
         envs = jnp.arange(n_envs)
         # Non-truncated envs scatter to the out-of-range slot K and are dropped.
         write_slot = jnp.where(truncated, state.final_next, slots)
-        final_obs = state.final_obs.at[write_slot, envs].set(jnp.asarray(step.next_obs, f32), mode="drop")
+        next_obs = jnp.asarray(step.next_obs, obs_dtype)
+        final_obs = state.final_obs.at[write_slot, envs].set(next_obs, mode="drop")
         row_slot = jnp.where(truncated, state.final_next, -1).astype(i32)
         final_next = jnp.where(truncated, (state.final_next + 1) % slots, state.final_next).astype(i32)
 

@@ -45,16 +45,18 @@ class EnvSpec:
     action_low: float = -1.0
     action_high: float = 1.0
     source: str = "mjcf"  # "playground" | "brax" | "mjcf"
+    obs_dtype: str = "float32"  # "uint8" for pixels
+    image_shape: tuple[int, ...] = ()  # (H, W, C) when obs [O] is an image flattened, O = H·W·C
 
 
 class EnvState(NamedTuple):
     """State of one environment; every leaf is an array, so it vmaps and scans as is."""
 
-    obs: jax.Array  # [O] float32  observation to act on (after auto-reset: the new episode's first)
+    obs: jax.Array  # [O] spec.obs_dtype  observation to act on (after auto-reset: the new episode's first)
     reward: jax.Array  # []  float32  reward of the step just taken (0 after reset)
     terminated: jax.Array  # []  bool  the step just taken ended the episode (no bootstrap)
     truncated: jax.Array  # []  bool  the step just taken hit the time limit and did not terminate
-    final_obs: jax.Array  # [O] float32  observation the step reached, before any auto-reset
+    final_obs: jax.Array  # [O] spec.obs_dtype  observation the step reached, before any auto-reset
     t: jax.Array  # []  int32  steps taken in the current episode
     key: jax.Array  # PRNG key for the next auto-reset
     physics: Any  # backend state: the flat model state x [n]
@@ -184,7 +186,7 @@ class Env:
         """Starts an episode: `x = model.init(init_key)`, `obs = model.observe(x)`, t = 0."""
         init_key, next_key = jax.random.split(key)
         x = self.model.init(init_key)
-        obs = self.model.observe(x).astype(jnp.float32)
+        obs = self.model.observe(x).astype(self.spec.obs_dtype)
         return EnvState(
             obs=obs,
             reward=jnp.zeros((), jnp.float32),
@@ -211,11 +213,11 @@ class Env:
         terminated = jnp.asarray(out.terminated, bool)
         done = terminated | truncating
         return EnvState(
-            obs=out.next_obs.astype(jnp.float32),
+            obs=out.next_obs.astype(self.spec.obs_dtype),
             reward=jnp.asarray(out.reward, jnp.float32),
             terminated=terminated,
             truncated=truncating & ~terminated,
-            final_obs=out.obs.astype(jnp.float32),
+            final_obs=out.obs.astype(self.spec.obs_dtype),
             t=jnp.where(done, 0, t1).astype(jnp.int32),
             key=jnp.where(done, carry_key, state.key),
             physics=out.next_x,

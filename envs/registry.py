@@ -85,7 +85,12 @@ def origin(env: Env) -> dict[str, Any] | None:
     """What `make` built `env` from — {"name", "overrides", "x64", "episode_length"} — when its code
     is this package's or a dependency's (built-in tasks, own tasks of `envs/`); None for an object
     `make` did not return, or a task a user registered (`register`) from code of their own. A
-    program cache may key on the former; nothing would say what the code of the latter is."""
+    program cache may key on the former; nothing would say what the code of the latter is. An env
+    built from another (`derived`, e.g. a pixel env) is the other's origin plus its settings."""
+    made = _derived.get(id(env))
+    if made is not None and made[0] is env:
+        task = origin(made[1])
+        return None if task is None else {**task, **made[2]}
     for key, cached in _cache.items():
         if cached is env:
             name = key[0]
@@ -100,6 +105,12 @@ def origin(env: Env) -> dict[str, Any] | None:
     return None
 
 
+def derived(env: Env, base: Env, **settings: Any) -> Env:
+    """Records that `env` was built from `base` with `settings` (JSON-able), for `origin`; returns env."""
+    _derived[id(env)] = (env, base, settings)
+    return env
+
+
 def _freeze(value: Any) -> Any:
     if isinstance(value, list | tuple):
         return tuple(_freeze(v) for v in value)
@@ -109,6 +120,7 @@ def _freeze(value: Any) -> Any:
 
 
 _cache: dict[tuple, Env] = {}
+_derived: dict[int, tuple[Env, Env, dict[str, Any]]] = {}  # id(env) -> (env, base, settings): `derived`
 
 
 def make(name: str, **overrides: Any) -> Env:

@@ -65,6 +65,8 @@ class DDPGConfig:
     """Largest atom of the distributional critic's support."""
     bf16: bool = False
     """Matrix products on bfloat16 inputs with float32 accumulation (`networks.Dense`)."""
+    image_shape: tuple[int, ...] = ()
+    """(H, W, C) of pixel observations (each network then has its own `networks.Encoder`); ()."""
 
     @classmethod
     def of(cls, cfg: Any) -> DDPGConfig:
@@ -82,6 +84,7 @@ class DDPGConfig:
             v_min=float(cfg.v_min) if cfg.distributional else DDPGConfig.v_min,
             v_max=float(cfg.v_max) if cfg.distributional else DDPGConfig.v_max,
             bf16=cfg.bf16,
+            image_shape=tuple(getattr(cfg, "image_shape", ())),
         )
 
 
@@ -99,12 +102,13 @@ class AgentStatic:
 
     @property
     def actor(self) -> Actor:
-        return Actor(self.act_dim, self.config.actor_hidden, self.config.norm, bf16=self.config.bf16)
+        c = self.config
+        return Actor(self.act_dim, c.actor_hidden, c.norm, bf16=c.bf16, image_shape=c.image_shape)
 
     @property
     def critic(self) -> Critic:
         c = self.config
-        return Critic(c.critic_hidden, c.norm, atoms=c.num_atoms, bf16=c.bf16)
+        return Critic(c.critic_hidden, c.norm, atoms=c.num_atoms, bf16=c.bf16, image_shape=c.image_shape)
 
     @property
     def support(self) -> jax.Array:

@@ -19,6 +19,7 @@ from ddpg_jax.cli.results import (
     PlanArgs,
     ReportArgs,
     ScoreArgs,
+    VideoArgs,
     cmd_cache,
     cmd_envs,
     cmd_eval,
@@ -26,6 +27,7 @@ from ddpg_jax.cli.results import (
     cmd_plan,
     cmd_report,
     cmd_score,
+    cmd_video,
 )
 from ddpg_jax.cli.training import ResumeArgs, SweepArgs, Train, cmd_resume, cmd_sweep, cmd_train
 from ddpg_jax.config import ConfigError
@@ -42,6 +44,7 @@ COMMANDS = {
     "score": (ScoreArgs, cmd_score),
     "report": (ReportArgs, cmd_report),
     "export": (ExportArgs, cmd_export),
+    "video": (VideoArgs, cmd_video),
     "cache": (CacheArgs, cmd_cache),
 }
 

@@ -14,7 +14,7 @@ import tyro
 import envs
 from ddpg_jax.cli.training import Repeated
 from ddpg_jax.config import ConfigError
-from ddpg_jax.host import evaluate, planner, policy, program_cache, report, score
+from ddpg_jax.host import evaluate, planner, policy, program_cache, report, score, video
 
 # Evaluating and scoring --------------------------------------------------------------------------
 
@@ -29,6 +29,8 @@ class EvalArgs:
     """Evaluation episodes, run in parallel."""
     seed: int = 12345
     """Seed of the evaluation episodes' initial states."""
+    video: bool = False
+    """Also write DIR/video.mp4: one greedy episode, rendered at 256×256 (`ddpg-jax video`)."""
 
 
 def cmd_eval(args: EvalArgs) -> int:
@@ -38,6 +40,30 @@ def cmd_eval(args: EvalArgs) -> int:
         f"checkpoint at env step {result['checkpoint_step']}: return {mean:.1f} ± {std:.1f} over {n} episodes"
     )
     print(json.dumps({k: v for k, v in result.items() if k != "returns"}))
+    if args.video:
+        print(video.describe(video.make_video(args.dir, Path(args.dir) / "video.mp4", seed=args.seed)))
+    return 0
+
+
+@dataclasses.dataclass
+class VideoArgs:
+    """Render the greedy policy of a run's last checkpoint (pixel run or not) as MP4 or GIF."""
+
+    dir: tyro.conf.Positional[str]
+    """Run directory (of `train`, or one run of a sweep)."""
+    out: str = "video.mp4"
+    """The video file: .mp4 (H.264, through the ffmpeg imageio-ffmpeg ships) or .gif."""
+    episodes: int = 1
+    """Episodes, one after the other."""
+    size: int = 256
+    """Height and width of the frames."""
+    seed: int = 0
+    """Seed of the episodes' initial states."""
+
+
+def cmd_video(args: VideoArgs) -> int:
+    info = video.make_video(args.dir, args.out, episodes=args.episodes, size=args.size, seed=args.seed)
+    print(video.describe(info))
     return 0
 
 

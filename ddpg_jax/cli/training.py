@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Annotated, Literal
 
 import tyro
 
 from ddpg_jax.config import CONFIG_KEYS, HPARAM_KEYS, MB_KEYS, MBConfig
-from ddpg_jax.host import distributed, sweep
+from ddpg_jax.host import distributed, sweep, video
 from ddpg_jax.host.driver import train_run
 from ddpg_jax.host.overrides import TOP_LEVEL, apply_sets
 from ddpg_jax.host.presets import make_preset
@@ -62,6 +63,8 @@ class Train(Recipe):
     """Parallel environments (default: the preset's)."""
     out: str = "runs/latest"
     """Run directory."""
+    video: bool = False
+    """At the end, write OUT/video.mp4: one episode of the greedy policy (`ddpg-jax video`)."""
 
 
 def cmd_train(args: Train) -> int:
@@ -87,9 +90,11 @@ def cmd_train(args: Train) -> int:
         f"final eval return {s['final_eval_return']:.1f} (best {s['best_eval_return']:.1f}) after "
         f"{s['env_steps']} env steps; train {s['train_seconds']:.1f} s, compile {s['compile_seconds']:.1f} s"
     )
+    if args.video:
+        print(video.describe(video.make_video(args.out, Path(args.out) / "video.mp4")))
     print(
         f"run directory: {args.out}  (summary.json, metrics.jsonl, plots/learning_curve.png, "
-        f"plots/q_vs_return.png, checkpoints/, tb/)"
+        f"plots/q_vs_return.png, checkpoints/, tb/{', video.mp4' if args.video else ''})"
     )
     return 0
 

@@ -36,6 +36,7 @@ from ddpg_jax.host.program_cache import ProgramCache, cache_root
 from ddpg_jax.host.programs import say
 from ddpg_jax.model_based import make_plugin
 from ddpg_jax.train import RUN_AXIS, Trainer, make_train
+from envs import pixels
 
 
 def enable_compilation_cache(path: str | None = None) -> str:
@@ -49,10 +50,14 @@ def enable_compilation_cache(path: str | None = None) -> str:
 
 
 def make_env(cfg: Config):
-    """Build the task, turning an unknown name or bad override into a one-line `ConfigError`."""
-    overrides = {"episode_length": cfg.episode_length} if cfg.episode_length else {}
+    """Build the task (`envs.pixels` over it when `cfg.pixels`), turning an unknown name or a bad
+    override into a one-line `ConfigError`."""
+    overrides = {"episode_length": cfg.episode_length} if cfg.episode_length and not cfg.pixels else {}
     try:
-        return envs.make(cfg.env, **overrides)
+        env = envs.make(cfg.env, **overrides)
+        if cfg.pixels:
+            env = pixels.make(env, size=cfg.pixel_size, frames=cfg.frames, episode_length=cfg.episode_length)
+        return env
     except ValueError as err:
         raise ConfigError(str(err).splitlines()[0]) from None
 

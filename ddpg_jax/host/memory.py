@@ -18,16 +18,27 @@ from ddpg_jax.replay import bytes_per_transition
 
 
 def bytes_per_run(cfg: Config, obs_dim: int, act_dim: int, episode_length: int) -> int:
-    """Device bytes one run's carry needs: replay (dominant) + networks, targets, Adam moments, envs."""
-    replay = bytes_per_transition(obs_dim, act_dim, episode_length) * cfg.replay_capacity
-    widths = [obs_dim, *cfg.actor_hidden, act_dim]
-    actor = sum((a + 1) * b for a, b in itertools.pairwise(widths))
-    cwidths = [obs_dim, cfg.critic_hidden[0], cfg.critic_hidden[0] + act_dim, *cfg.critic_hidden[1:], 1]
-    critic = sum((a + 1) * b for a, b in itertools.pairwise(cwidths)) * (2 if cfg.twin_critics else 1)
+    """Device bytes one run's carry needs: replay (dominant) + networks, targets, Adam moments, envs.
+
+    From pixels, observations are stored as uint8 and each network starts with the conv encoder
+    (`networks.Encoder`), whose feature maps dominate an update's activations."""
+    replay = bytes_per_transition(obs_dim, act_dim, episode_length, 1 if cfg.pixels else 4)
+    features, conv, maps = obs_dim, 0, 0
+    if cfg.pixels:  # three 3×3 VALID convolutions of 32 filters, the first with stride 2
+        side = (cfg.pixel_size - 3) // 2 + 1
+        features, maps = 32 * (side - 4) ** 2, 3 * 32 * side**2
+        conv = (9 * cfg.image_shape[2] + 1) * 32 + 2 * (9 * 32 + 1) * 32
+    widths = [features, *cfg.actor_hidden, act_dim]
+    actor = conv + sum((a + 1) * b for a, b in itertools.pairwise(widths))
+    cwidths = [features, cfg.critic_hidden[0], cfg.critic_hidden[0] + act_dim, *cfg.critic_hidden[1:], 1]
+    critic = conv + sum((a + 1) * b for a, b in itertools.pairwise(cwidths))
+    critic *= 2 if cfg.twin_critics else 1
     params = 4 * (actor + critic) * 4  # online, target, two Adam moments; float32
     # Activations of one update (batch × widest layer, a few copies) and the env states.
-    work = 4 * cfg.batch_size * max(widths + cwidths) * 16 + 4 * cfg.num_envs * 4096
-    return int(replay + params + work)
+    work = 4 * cfg.batch_size * max([*widths, *cwidths, maps]) * 16 + 4 * cfg.num_envs * 4096
+    if cfg.pixels:  # the envs' frames and observations, and the renderer's per-pixel work
+        work += cfg.num_envs * obs_dim * 64
+    return int(replay * cfg.replay_capacity + params + work)
 
 
 def carry_bytes(trainer: Any, hp: HParams) -> int:

@@ -7,7 +7,8 @@ held the task's sizes loads the task once to read them, and traces nothing eithe
 
 `export_policy` writes a self-contained policy, readable without this package:
 
-    policy.json   format, algorithm, task, obs_dim, act_dim, the actor's architecture
+    policy.json   format, algorithm, task, obs_dim, act_dim, the observation's dtype and image
+                  shape (uint8 frames [H, W, 3F] for a pixel run, with its encoder), the actor's architecture
                   (μ(s) = tanh(mlp(s)): hidden widths, ReLU, normalisation), the checkpoint's step,
                   and the observation normalisation: null, or the running mean and variance and
                   x̂ = clip((x − mean)/√(var + eps), ±clip) applied before the MLP (`Config.obs_norm`)
@@ -101,7 +102,9 @@ def export_policy(run_dir: str | Path, out: str | Path) -> dict[str, Any]:
     flat = jax.tree_util.tree_flatten_with_path(variables)[0]
     arrays = {"/".join(str(getattr(k, "key", k)) for k in path): np.asarray(v) for path, v in flat}
     np.savez(out / "policy.npz", **arrays)
-    obs = jax.ShapeDtypeStruct(jax.export.symbolic_shape(f"b, {policy.obs_dim}"), jnp.float32)
+    cfg = policy.record.cfg
+    obs_dtype = jnp.uint8 if cfg.pixels else jnp.float32  # a pixel policy reads the stacked frames
+    obs = jax.ShapeDtypeStruct(jax.export.symbolic_shape(f"b, {policy.obs_dim}"), obs_dtype)
     exported = jax.export.export(jax.jit(policy), platforms=_platforms())(obs)
     (out / "policy.jax").write_bytes(exported.serialize())
     rec = policy.record
@@ -122,6 +125,13 @@ def export_policy(run_dir: str | Path, out: str | Path) -> dict[str, Any]:
             "matmul": "bfloat16 inputs, float32 accumulation" if actor.bf16 else "float32",
         },
         "observation_normalization": _obs_norm(actor, variables),
+        "observation": {
+            "dtype": jnp.dtype(obs_dtype).name,
+            "image_shape": list(cfg.image_shape) or None,  # obs [O] = frames [H, W, 3F] flattened
+            "encoder": "3 × (3×3 VALID conv, 32 filters, ReLU), strides 2, 1, 1; pixels / 255"
+            if cfg.pixels
+            else None,
+        },
         "action_bounds": [-1.0, 1.0],
         "npz": "policy.npz",
         "jax_export": "policy.jax",

@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import os
 import zlib
 from collections import defaultdict
 from collections.abc import Sequence
@@ -281,6 +282,9 @@ def _md_escape(text: str) -> str:
     return text.replace("|", "\\|")
 
 
+VIDEO_SUFFIXES = (".mp4", ".gif")  # what `ddpg-jax video` / `train --video` write into a run directory
+
+
 def to_markdown(report: dict[str, Any], title: str = "") -> str:
     """The report's Markdown: one table of configs, one across tasks where there is one."""
     b = report["bootstrap"]
@@ -332,6 +336,8 @@ def to_markdown(report: dict[str, Any], title: str = "") -> str:
         lines += ["", "Skipped: " + "; ".join(f"{p} ({why})" for p, why in report["skipped"])]
     if report.get("plots"):
         lines += ["", "Learning curves: " + ", ".join(report["plots"])]
+    if report.get("videos"):
+        lines += ["", "Videos of the greedy policies: " + ", ".join(f"[{v}]({v})" for v in report["videos"])]
     return "\n".join(lines) + "\n"
 
 
@@ -366,6 +372,8 @@ def make_report(
     report["skipped"] = skipped
     out.mkdir(parents=True, exist_ok=True)
     report["plots"] = [str(p) for p in plot_curves(report, out / "plots")] if plots else []
+    videos = [v for run in runs for v in sorted(run.path.iterdir()) if v.suffix in VIDEO_SUFFIXES]
+    report["videos"] = [os.path.relpath(v, out) for v in videos]
     markdown = to_markdown(report, title=str(root))
     (out / "report.md").write_text(markdown)
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")

@@ -1,0 +1,169 @@
+"""DDPG from pixels (`envs.pixels`, `Config.pixels`) and videos (`ddpg-jax video`).
+
+The pixel env against its task (rewards summed over the repeated steps, each frame the render of
+the state it shows, each frame stored once in the replay), a short pixel run that resumes bitwise
+and evaluates, and videos of N frames that can be read back.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from ddpg_jax import cli, networks
+from ddpg_jax.config import Config, ConfigError, HParams, validate
+from ddpg_jax.host import driver, memory
+from ddpg_jax.host.policy import load_policy
+from ddpg_jax.replay import bytes_per_transition, make_replay
+from envs import pixels, render
+
+SIZE, FRAMES = 16, 3
+
+
+@pytest.fixture(scope="module")
+def cartpole():
+    task = envs.make("cartpole_swingup")
+    return task, pixels.make(task, size=SIZE, frames=FRAMES)
+
+
+def test_the_pixel_env_is_the_task_repeated_and_rendered(cartpole):
+    task, env = cartpole
+    n = task.model.state_dim
+    assert env.spec.obs_dim == SIZE * SIZE * 3 * FRAMES and env.spec.obs_dtype == "uint8"
+    assert env.spec.image_shape == (SIZE, SIZE, 9) and env.model.state_dim == FRAMES * n
+    assert env.spec.episode_length == math.ceil(task.spec.episode_length / FRAMES) == 334
+    assert env.spec.dt == pytest.approx(FRAMES * task.spec.dt)
+    draw = jax.jit(render.make_renderer(task.physics, width=SIZE, height=SIZE))
+    state = jax.jit(env.reset)(jax.random.key(0))
+    x0 = state.physics[-n:]
+    assert state.obs.dtype == jnp.uint8
+    np.testing.assert_array_equal(state.physics, jnp.tile(x0, FRAMES))  # reset: F equal states
+    u = jnp.array([0.7])
+    step = jax.jit(env.step)
+    stepped = step(state, u)
+    # the task stepped F times under the same action: states, summed reward, one frame each
+    x, total, transition = x0, 0.0, jax.jit(task.model.transition)
+    for k in range(FRAMES):
+        x, r, _, _ = transition(x, u)
+        x_k = stepped.physics[k * n : (k + 1) * n]
+        np.testing.assert_allclose(x_k, x, rtol=1e-5, atol=1e-6)
+        total += float(r)
+        frame = stepped.obs.reshape(SIZE, SIZE, FRAMES, 3)[:, :, k]
+        np.testing.assert_array_equal(frame, draw(x_k))
+    assert float(stepped.reward) == pytest.approx(total, rel=1e-5)
+    # the Model's contract: transition's observation is observe(x')
+    x1, _, obs1, _ = jax.jit(env.model.transition)(state.physics, u)
+    np.testing.assert_array_equal(obs1, jax.jit(env.model.observe)(x1))
+    # pushed for 20 steps, the cart has moved: the newest frame differs from the reset's
+    pushed = state
+    for _ in range(20):
+        pushed = step(pushed, jnp.ones(1))
+    assert np.mean(np.asarray(pushed.obs) != np.asarray(state.obs)) > 0.01
+
+
+def test_pixel_replay_stores_uint8_frames_once(cartpole):
+    _, env = cartpole
+    obs_dim = env.spec.obs_dim
+    replay = make_replay(64, 2, obs_dim, 1, 8, env.spec.episode_length, obs_dtype=jnp.uint8)
+    state = replay.init()
+    assert state.obs.dtype == jnp.uint8 and state.final_obs.dtype == jnp.uint8
+    # per transition: one observation of bytes (its next_obs is the next row's), the rest float32
+    per = bytes_per_transition(obs_dim, 1, env.spec.episode_length, obs_bytes=1)
+    assert per == pytest.approx(obs_dim + 4 * 3 + 4 + obs_dim / env.spec.episode_length)
+    # 64×64, F = 3: 36 864 bytes of frames, 32 + 4 of the rest and 110 of the truncation side ring
+    assert bytes_per_transition(9 * 64 * 64, 6, 334, obs_bytes=1) == pytest.approx(36_864 + 36 + 36_864 / 334)
+    cfg = Config(env="cartpole_swingup", pixels=True, pixel_size=SIZE, replay_capacity=10_000)
+    assert memory.bytes_per_run(cfg, obs_dim, 1, 334) > 10_000 * obs_dim
+
+
+def test_the_patch_convolution_equals_lax_conv_and_the_encoder_sizes():
+    x = jax.random.uniform(jax.random.key(0), (2, 11, 13, 5))
+    for stride in (1, 2):
+        conv = networks.Conv(4, 3, stride)
+        params = conv.init(jax.random.key(1), x)["params"]
+        bound = 1 / math.sqrt(9 * 5)  # the paper's U[-1/√f, 1/√f], f = fan-in
+        assert 0.9 * bound < float(jnp.max(jnp.abs(params["kernel"]))) <= bound
+        ref = jax.lax.conv_general_dilated(
+            x, params["kernel"], (stride, stride), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
+        )
+        out = conv.apply({"params": params}, x)
+        np.testing.assert_allclose(out, ref + params["bias"], rtol=1e-5, atol=1e-6)
+    encoder = networks.Encoder((64, 64, 9))
+    obs = jnp.zeros((3, 64 * 64 * 9), jnp.uint8)
+    assert encoder.apply(encoder.init(jax.random.key(0), obs), obs).shape == (3, 27 * 27 * 32)
+
+
+SMALL = [
+    "--env", "cartpole_swingup", "--num-envs", "2", "--no-progress",
+    *("--set", "pixels=true"), *("--set", f"pixel_size={SIZE}"), *("--set", "episode_length=20"),
+    *("--set", "batch_size=16"), *("--set", "warmup_steps=32"), *("--set", "replay_capacity=512"),
+    *("--set", "actor_hidden=16,16"), *("--set", "critic_hidden=16,16"), *("--set", "eval_every=32"),
+    *("--set", "eval_episodes=2"), *("--set", "checkpoint_every=1"),
+]  # fmt: skip
+
+
+def metrics(run):
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in x.items() if k not in ("charts/SPS", "charts/wall_seconds")} for x in lines]
+
+
+def test_a_pixel_run_resumes_bitwise_evaluates_and_makes_videos(tmp_path, capsys):
+    full, part = tmp_path / "full", tmp_path / "part"
+    assert cli.main(["train", *SMALL, "--total-steps", "128", "--out", str(full)]) == 0
+    assert cli.main(["train", *SMALL, "--total-steps", "64", "--out", str(part)]) == 0
+    assert cli.main(["resume", str(part), "--total-steps", "128", "--no-progress"]) == 0
+    history = metrics(full)
+    assert [x["step"] for x in history] == [64, 96, 128] and metrics(part) == history
+    assert all(np.isfinite(x["losses/critic_loss"]) for x in history)
+    capsys.readouterr()
+    assert cli.main(["eval", str(part), "--episodes", "3", "--video"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[1])
+    assert result["episodes"] == 3 and result["checkpoint_step"] == 128
+    # one episode: 20 pixel steps of 3 control steps at 100 Hz, written at 50 fps: 30 frames
+    import imageio_ffmpeg
+
+    reader = imageio_ffmpeg.read_frames(str(part / "video.mp4"))
+    meta = next(reader)
+    assert meta["size"] == (256, 256) and meta["fps"] == pytest.approx(50)
+    assert sum(1 for _ in reader) == 30
+    assert cli.main(["export", str(part), "--out", str(tmp_path / "policy")]) == 0
+    info = json.loads((tmp_path / "policy" / "policy.json").read_text())
+    assert info["observation"]["dtype"] == "uint8" and info["observation"]["image_shape"] == [SIZE, SIZE, 9]
+    exported = jax.export.deserialize(bytearray((tmp_path / "policy" / "policy.jax").read_bytes()))
+    frames = jax.random.randint(jax.random.key(0), (2, SIZE * SIZE * 9), 0, 256).astype(jnp.uint8)
+    np.testing.assert_allclose(exported.call(frames), load_policy(part)(frames), atol=1e-6)
+    assert cli.main(["report", str(part), "--no-plots"]) == 0
+    assert "[video.mp4](video.mp4)" in (part / "report.md").read_text()
+    gif = tmp_path / "policy.gif"
+    assert cli.main(["video", str(part), "--out", str(gif), "--episodes", "2", "--size", "32"]) == 0
+    from PIL import Image
+
+    with Image.open(gif) as image:  # 60 frames of 20 ms (Pillow merges equal neighbours' durations)
+        durations = []
+        for i in range(image.n_frames):
+            image.seek(i)
+            durations.append(image.info["duration"])
+        assert image.size == (32, 32) and sum(durations) == 60 * 20 and image.n_frames > 50
+        assert len(np.unique(np.asarray(image.convert("RGB")).reshape(-1, 3), axis=0)) > 2  # not blank
+
+
+def test_bad_pixel_settings_are_one_line_errors(tmp_path, capsys):
+    hp = HParams()
+    for bad, match in [
+        (dict(algo="naf"), "pixels=True applies to ddpg and td3"),
+        (dict(obs_norm=True), "obs_norm=True applies to state"),
+        (dict(pixel_size=8), "pixel_size=8"),
+        (dict(frames=0), "frames=0"),
+    ]:
+        with pytest.raises(ConfigError, match=match):
+            validate(Config(pixels=True, **bad), hp)
+    with pytest.raises(ConfigError, match="no MJX physics"):
+        driver.make_env(Config(env="brax/inverted_pendulum", pixels=True))
+    assert cli.main(["video", str(tmp_path), "--out", str(tmp_path / "v.avi")]) == 2
+    assert "must end in .mp4 or .gif" in capsys.readouterr().err
