@@ -123,7 +123,7 @@ def make_train(
         batch_size=cfg.batch_size,
         episode_length=episode_length(cfg, env),
         n_step=cfg.n_step,
-        obs_dtype=spec.obs_dtype,
+        obs_dtype=getattr(spec, "obs_dtype", "float32"),  # specs of user envs may not say
     )
     noise = make_noise(cfg.noise, act_dim, sigma_range=cfg.noise_sigma_range)
     reset_envs, step_envs = envs.batched(env)  # one flat env axis under the host's run vmap

@@ -481,7 +481,7 @@ def shade(scene: Scene, pose: Pose, hits: Hits) -> jax.Array:
         gain = jnp.maximum(-_dot(n, ray), 0.0)
         if light.type == SPOT:
             cos = _dot(ray, jnp.broadcast_to(direction, n.shape))
-            cone = jnp.maximum(cos, light.cos_cutoff) ** light.exponent  # clamped: no denormals
+            cone = jnp.maximum(cos, light.cos_cutoff) ** light.exponent  # 0 below the cutoff anyway
             gain = gain * jnp.where(cos >= light.cos_cutoff, cone, 0.0)
         lit = lit + light.diffuse * gain[..., None]
     rgb = jnp.where((hits.geom >= 0)[..., None], hits.rgb * lit, jnp.asarray(SKY, jnp.float32))
