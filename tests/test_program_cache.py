@@ -112,7 +112,7 @@ def test_the_switch(cache_dir, monkeypatch):
         seen.update(kwargs)
         raise KeyboardInterrupt  # only the arguments matter
 
-    monkeypatch.setattr(cli, "train_run", stand_in)
+    monkeypatch.setattr(cli.training, "train_run", stand_in)
     with pytest.raises(KeyboardInterrupt):
         cli.cmd_train(cli.Train(env="pendulum_swingup", no_program_cache=True))
     assert seen["program_cache"] is False
