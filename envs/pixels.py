@@ -95,8 +95,3 @@ def make(env: Env, *, size: int = 64, frames: int = 3, camera: int | str = 0, ep
     model = make_model(frames * n, task.act_dim, init, transition, observe, terminated)
     made = _made[(env, *settings.values())] = Env(spec=spec, model=model)
     return registry.derived(made, env, pixels=settings)
-
-
-def newest(x: jax.Array, frames: int) -> jax.Array:
-    """The task state a pixel env's state `x` [..., F·n] shows last: [..., n] (for videos)."""
-    return x.reshape(*x.shape[:-1], frames, -1)[..., -1, :]

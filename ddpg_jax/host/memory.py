@@ -22,7 +22,7 @@ def bytes_per_run(cfg: Config, obs_dim: int, act_dim: int, episode_length: int) 
 
     From pixels, observations are stored as uint8 and each network starts with the conv encoder
     (`networks.Encoder`), whose feature maps dominate an update's activations."""
-    replay = bytes_per_transition(obs_dim, act_dim, episode_length, 1 if cfg.pixels else 4)
+    per_transition = bytes_per_transition(obs_dim, act_dim, episode_length, 1 if cfg.pixels else 4)
     features, conv, maps = obs_dim, 0, 0
     if cfg.pixels:  # three 3×3 VALID convolutions of 32 filters, the first with stride 2
         side = (cfg.pixel_size - 3) // 2 + 1
@@ -38,7 +38,7 @@ def bytes_per_run(cfg: Config, obs_dim: int, act_dim: int, episode_length: int) 
     work = 4 * cfg.batch_size * max([*widths, *cwidths, maps]) * 16 + 4 * cfg.num_envs * 4096
     if cfg.pixels:  # the envs' frames and observations, and the renderer's per-pixel work
         work += cfg.num_envs * obs_dim * 64
-    return int(replay * cfg.replay_capacity + params + work)
+    return int(per_transition * cfg.replay_capacity + params + work)
 
 
 def carry_bytes(trainer: Any, hp: HParams) -> int:

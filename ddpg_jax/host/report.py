@@ -282,9 +282,6 @@ def _md_escape(text: str) -> str:
     return text.replace("|", "\\|")
 
 
-VIDEO_SUFFIXES = (".mp4", ".gif")  # what `ddpg-jax video` / `train --video` write into a run directory
-
-
 def to_markdown(report: dict[str, Any], title: str = "") -> str:
     """The report's Markdown: one table of configs, one across tasks where there is one."""
     b = report["bootstrap"]
@@ -372,7 +369,7 @@ def make_report(
     report["skipped"] = skipped
     out.mkdir(parents=True, exist_ok=True)
     report["plots"] = [str(p) for p in plot_curves(report, out / "plots")] if plots else []
-    videos = [v for run in runs for v in sorted(run.path.iterdir()) if v.suffix in VIDEO_SUFFIXES]
+    videos = [v for run in runs for v in sorted(run.path.iterdir()) if v.suffix in rundir.VIDEO_SUFFIXES]
     report["videos"] = [os.path.relpath(v, out) for v in videos]
     markdown = to_markdown(report, title=str(root))
     (out / "report.md").write_text(markdown)

@@ -30,6 +30,8 @@ import numpy as np
 
 from ddpg_jax.config import MB_KEYS, Config, ConfigError, HParams, MBConfig
 
+VIDEO_SUFFIXES = (".mp4", ".gif")  # videos in a run directory (`ddpg-jax video`, `train --video`)
+
 CONFIG = "config.json"
 METRICS = "metrics.jsonl"
 SUMMARY = "summary.json"

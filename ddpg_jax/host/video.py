@@ -24,21 +24,20 @@ import numpy as np
 
 import envs
 from ddpg_jax.config import ConfigError
-from ddpg_jax.host import driver
+from ddpg_jax.host import driver, rundir
 from ddpg_jax.host.checkpoint import locate
 from ddpg_jax.host.policy import load_policy
 from ddpg_jax.train import episode_length
 from envs import render
 
 MAX_FPS = 50
-FORMATS = (".mp4", ".gif")
 _DRAW_BATCH = 64  # frames drawn per compiled call
 
 
 def check_out(out: str | Path) -> Path:
     """The video's path, refused (ConfigError) unless it ends in .mp4 or .gif."""
     out = Path(out)
-    if out.suffix.lower() not in FORMATS:
+    if out.suffix.lower() not in rundir.VIDEO_SUFFIXES:
         raise ConfigError(f"--out {out}: the video must end in .mp4 or .gif")
     return out
 
