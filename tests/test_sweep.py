@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -221,6 +222,53 @@ def test_sweep_groups_grid_and_memory_split_give_the_same_numbers(tmp_path, monk
     # each run directory is a complete run record
     run = tmp_path / "one" / one["index"][0]["dir"]
     assert {"config.json", "metrics.jsonl", "summary.json"} <= {p.name for p in run.iterdir()}
+
+
+def test_a_sweep_stopped_between_groups_resumes_every_group(tmp_path, monkeypatch):
+    """sweep.json holds the whole plan before the first group runs: a sweep of two static grid
+    points (two programs, one group each) stopped after the first resumes the second from its
+    beginning, and every run then equals the uninterrupted sweep's bitwise."""
+    import ddpg_jax.host.driver
+
+    monkeypatch.setattr(ddpg_jax.host.driver, "make_env", lambda cfg: Probe("obs"))
+    base = dict(
+        env="probe",
+        algo="ddpg",
+        preset="fast",
+        seeds=2,
+        sets=SMALL,
+        grid=["batch_size=32,64"],
+        progress=False,
+    )
+    full = sweep.run_sweep(**base, out=tmp_path / "full")
+    assert full["groups"] == 2
+    drive, calls = ddpg_jax.host.driver.drive, []
+
+    def stop_at_the_second(*args, **kw):
+        calls.append(args[3])
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # the user's ^C (or a job's time limit) between the groups
+        return drive(*args, **kw)
+
+    monkeypatch.setattr(ddpg_jax.host.driver, "drive", stop_at_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run_sweep(**base, out=tmp_path / "part")
+    record = json.loads((tmp_path / "part" / "sweep.json").read_text())
+    assert [g["id"] for g in record["groups"]] == ["g0", "g1"]  # the plan, though g1 never began
+    assert [g["static"] for g in record["groups"]] == [{"batch_size": 32}, {"batch_size": 64}]
+    assert len(json.loads((tmp_path / "part" / "index.json").read_text())) == 2
+    shutil.copytree(tmp_path / "part", tmp_path / "none")
+    shutil.rmtree(tmp_path / "none" / "groups")  # as if stopped before the first group's warm-up
+    monkeypatch.setattr(ddpg_jax.host.driver, "drive", drive)
+    resumed = sweep.resume(tmp_path / "part", progress=False)
+    assert len(resumed["summaries"]) == 4
+    index = json.loads((tmp_path / "part" / "index.json").read_text())
+    assert sorted(e["dir"] for e in index) == sorted(e["dir"] for e in full["index"])
+    for entry in full["index"]:
+        a, b = lines(tmp_path / "full" / entry["dir"]), lines(tmp_path / "part" / entry["dir"])
+        assert len(a) == 5 and a == b  # 5 chunks of 256 env steps after the warm-up, bitwise
+    # a sweep none of whose groups began has nothing to resume: one line, exit 2
+    assert cli.main(["resume", str(tmp_path / "none")]) == 2
 
 
 def test_sharded_sweep_equals_unsharded(tmp_path):

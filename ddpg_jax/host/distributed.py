@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 
@@ -170,10 +171,31 @@ def _every(x: np.ndarray) -> np.ndarray:
 
 
 def gather(tree: Any) -> Any:
-    """Every leaf of `tree` (global arrays, run axis first) as a host numpy array on every process."""
+    """Every leaf of `tree` (global arrays, run axis first) as a host numpy array on every process.
+
+    Over several processes the leaves of each dtype travel together: they are joined on the device
+    into one [R, Σ size/R] array (`_joined`), gathered in one collective and split again on the host."""
     if not multi():
         return jax.device_get(tree)
-    return jax.tree.map(np.asarray, _collective(multihost_utils.process_allgather, tree, tiled=True))
+    leaves, treedef = jax.tree.flatten(tree)
+    dtypes = sorted({str(x.dtype) for x in leaves})
+    groups = [[i for i, x in enumerate(leaves) if str(x.dtype) == d] for d in dtypes]
+    joined = _joined(tuple(tuple(leaves[i] for i in g) for g in groups))
+    every = _collective(multihost_utils.process_allgather, joined, tiled=True)
+    out: list[Any] = [None] * len(leaves)
+    for group, host in zip(groups, every, strict=True):
+        host, start = np.asarray(host), 0
+        for i in group:
+            size = int(np.prod(leaves[i].shape[1:], dtype=np.int64))
+            out[i] = host[:, start : start + size].reshape(leaves[i].shape)
+            start += size
+    return jax.tree.unflatten(treedef, out)
+
+
+@jax.jit
+def _joined(groups: tuple[tuple[jax.Array, ...], ...]) -> tuple[jax.Array, ...]:
+    """Each group of same-dtype leaves [R, ...] as one [R, K] array (the run axis keeps its sharding)."""
+    return tuple(jnp.concatenate([x.reshape(x.shape[0], -1) for x in g], axis=1) for g in groups)
 
 
 def barrier(name: str) -> None:

@@ -44,8 +44,10 @@ def run_sweep(
 ) -> dict[str, Any]:
     """Run seeds 0 … seeds-1 of every grid point; returns {dir, runs, groups, index}.
 
-    Every program is built (and so validated) before the directory is touched or anything
-    compiles. `record` (e.g. the command's arguments) is kept in sweep.json as `args`.
+    Every program is built (and so validated) and every group planned before the directory is
+    touched or anything compiles; sweep.json holds the whole plan before the first group runs, so
+    that `resume` finishes every group of a sweep stopped anywhere. `record` (e.g. the command's
+    arguments) is kept in sweep.json as `args`.
     """
     if seeds < 1:
         raise ConfigError(f"--seeds={seeds}; must be >= 1")
@@ -67,7 +69,9 @@ def run_sweep(
             validate(cfg, hp)
             points.append((t_point, hp))
         env_ = driver.make_env(cfg)
-        plan.append((s_point, cfg, mb, points, env_, driver.build_trainer(cfg, env_, mb)))
+        trainer = driver.build_trainer(cfg, env_, mb)
+        sizes = _group_sizes(cfg, mb, env_, trainer, points[0][1], len(points) * seeds, memory_limit_gb)
+        plan.append((s_point, cfg, mb, points, env_, sizes))
     main = distributed.is_main()
     if not overwrite and Path(out).exists() and any(Path(out).iterdir()):  # every process refuses alike
         raise ConfigError(f"{out} already holds a run; pass --overwrite to replace it")
@@ -75,10 +79,9 @@ def run_sweep(
         driver.prepare_dir(out, overwrite=overwrite)
     distributed.barrier("sweep directory")
     out = Path(out)
-    sweep_record: dict[str, Any] = {"args": record or {}, "groups": []}
-    index = []
     versions = driver.versions()
-    for s_point, cfg, mb, points, env_, trainer in plan:
+    groups = []  # (record, cfg, mb, env, members): every group of every static point, planned up front
+    for s_point, cfg, mb, points, env_, sizes in plan:
         runs = []
         for t_point, hp in points:
             point = {**s_point, **t_point}
@@ -92,59 +95,81 @@ def run_sweep(
                         spec.out, cfg, hp, seed, mb=mb, sweep=sweep, versions=versions, spec=env_.spec
                     )
                 runs.append(spec)
-        distributed.barrier("run directories")
-        _check_shared(out, runs, rundir.CONFIG)  # every process sees what process 0 wrote
-        per_run = memory.bytes_per_run(cfg, env_.spec.obs_dim, env_.spec.act_dim, episode_length(cfg, env_))
-        if mb is not None:  # B, B_old, the model, R_f and the NN's data ring on top of the plain carry
-            hp0 = points[0][1]
-            per_run += memory.carry_bytes(trainer, hp0) - memory.carry_bytes(
-                driver.build_trainer(cfg, env_), hp0
-            )
-        devices = len(jax.devices())  # every process's
-        # the least of every process's memory (a device's, or the host's on CPU), as much on each
-        available = distributed.least(memory.available_bytes(memory_limit_gb)) * jax.process_count()
-        sizes = memory.group_sizes(len(runs), per_run, available, devices, driver.min_runs_per_device())
-        width = max(sizes)
         start = 0
         for size in sizes:
-            gid = f"g{len(sweep_record['groups'])}"
             members = runs[start : start + size]
             start += size
-            sweep_record["groups"].append(
-                {
-                    "id": gid,
-                    "static": s_point,
-                    "config": cfg.to_dict(),
-                    "width": width,
-                    "runs": [str(r.out.relative_to(out)) for r in members],
-                }
-            )
-            if main:
-                rundir.write_sweep(out, sweep_record)
-            summaries, _ = driver.drive(
-                cfg,
-                env_,
-                members,
-                rundir.group_dir(out, gid),
-                mb=mb,
-                progress=progress,
-                pad_to=width,
-                program_cache=program_cache,
-            )
-            for r, s in zip(members, summaries, strict=True):
-                index.append(
-                    {
-                        "label": r.out.parent.name,
-                        "seed": r.seed,
-                        "dir": str(r.out.relative_to(out)),
-                        "summary": s,
-                    }
-                )
-            distributed.barrier("group done")
-            _check_shared(out, members, rundir.SUMMARY)  # and every process what the others wrote
-            if main:
-                rundir.write_index(out, index)
-    return {"dir": str(out), "runs": len(index), "groups": len(sweep_record["groups"]), "index": index}
+            record_ = {
+                "id": f"g{len(groups)}",
+                "static": s_point,
+                "config": cfg.to_dict(),
+                "width": max(sizes),
+                "runs": [str(r.out.relative_to(out)) for r in members],
+            }
+            groups.append((record_, cfg, mb, env_, members))
+    if main:  # the whole plan, before any group runs: a sweep stopped anywhere resumes every group
+        rundir.write_sweep(out, {"args": record or {}, "groups": [g[0] for g in groups]})
+    distributed.barrier("run directories")
+    _check_shared(out, [r for g in groups for r in g[4]], rundir.CONFIG)  # all see what process 0 wrote
+    index = []
+    for group, cfg, mb, env_, members in groups:
+        summaries = _drive_group(out, group, cfg, env_, members, mb, False, progress, program_cache)
+        index += [_entry(out, r, s) for r, s in zip(members, summaries, strict=True)]
+        if main:
+            rundir.write_index(out, index)
+    return {"dir": str(out), "runs": len(index), "groups": len(groups), "index": index}
+
+
+def _group_sizes(
+    cfg: Config, mb: MBConfig | None, env: Any, trainer: Any, hp: Any, runs: int, limit_gb: float | None
+) -> list[int]:
+    """How `runs` runs of one static point split into groups that fit the memory (`host.memory`):
+    the least of every process's (a device's, or the host's on CPU), as much on each."""
+    per_run = memory.bytes_per_run(cfg, env.spec.obs_dim, env.spec.act_dim, episode_length(cfg, env))
+    if mb is not None:  # B, B_old, the model, R_f and the NN's data ring on top of the plain carry
+        per_run += memory.carry_bytes(trainer, hp) - memory.carry_bytes(driver.build_trainer(cfg, env), hp)
+    available = distributed.least(memory.available_bytes(limit_gb)) * jax.process_count()
+    devices = len(jax.devices())  # every process's
+    return memory.group_sizes(runs, per_run, available, devices, driver.min_runs_per_device())
+
+
+def _drive_group(
+    root: Path,
+    group: dict[str, Any],
+    cfg: Config,
+    env: Any,
+    runs: list[driver.RunSpec],
+    mb: MBConfig | None,
+    resume: bool,
+    progress: bool,
+    program_cache: bool,
+) -> list[dict[str, Any]]:
+    """Run (or resume) one group as one vmapped program; every process then checks that it sees
+    every run's summary. Returns the runs' summaries."""
+    summaries, _ = driver.drive(
+        cfg,
+        env,
+        runs,
+        rundir.group_dir(root, group["id"]),
+        mb=mb,
+        resume=resume,
+        progress=progress,
+        pad_to=group["width"],
+        program_cache=program_cache,
+    )
+    distributed.barrier("group done")
+    _check_shared(root, runs, rundir.SUMMARY)  # every process sees what the others wrote
+    return summaries
+
+
+def _entry(root: Path, run: driver.RunSpec, summary: dict[str, Any]) -> dict[str, Any]:
+    """A run's line of index.json."""
+    return {
+        "label": run.out.parent.name,
+        "seed": run.seed,
+        "dir": str(run.out.relative_to(root)),
+        "summary": summary,
+    }
 
 
 def _check_shared(out: Path, runs: list[driver.RunSpec], name: str) -> None:
@@ -219,42 +244,37 @@ def resume(
 
 
 def _resume_sweep(root: Path, total_steps: int | None, progress: bool, program_cache: bool) -> dict[str, Any]:
+    """Resume every group of the sweep's plan from its last checkpoint; a group that never saved
+    one (the sweep stopped before it began) starts from the beginning."""
     record = rundir.read_sweep(root)
     planned = []
     for group in record["groups"]:  # check every group before any resumes
         recs = [rundir.read_config(root / rel) for rel in group["runs"]]
         gdir = rundir.group_dir(root, group["id"])
-        if not has_checkpoint(gdir):
-            raise ConfigError(f"{gdir} holds no checkpoint to resume from")
         cfg = _check_total(gdir, recs[0].cfg, total_steps)
         validate(cfg, recs[0].hp)
-        planned.append((group, recs, cfg))
+        planned.append((group, recs, cfg, has_checkpoint(gdir)))
+    if not any(started for *_, started in planned):
+        raise ConfigError(f"{root} holds no checkpoint to resume from (no group of the sweep began)")
     main = distributed.is_main()
     index = {entry["dir"]: entry for entry in rundir.read_index(root)}
     summaries = []
-    for group, recs, cfg in planned:
-        if cfg.total_steps != recs[0].cfg.total_steps and main:
+    for group, recs, cfg, started in planned:
+        if main:
             for rel in group["runs"]:
-                rundir.set_total_steps(root / rel, cfg.total_steps)
+                if cfg.total_steps != recs[0].cfg.total_steps:
+                    rundir.set_total_steps(root / rel, cfg.total_steps)
+                if not started:
+                    rundir.truncate_metrics(root / rel, -1)  # nothing was logged before its first save
+        distributed.barrier("group records")
         runs = [driver.RunSpec(r.seed, r.hp, root / rel) for r, rel in zip(recs, group["runs"], strict=True)]
         env = driver.make_env(cfg)
-        group_summaries, _ = driver.drive(
-            cfg,
-            env,
-            runs,
-            rundir.group_dir(root, group["id"]),
-            resume=True,
-            progress=progress,
-            mb=recs[0].mb,
-            pad_to=group["width"],
-            program_cache=program_cache,
+        group_summaries = _drive_group(
+            root, group, cfg, env, runs, recs[0].mb, started, progress, program_cache
         )
-        for rel, r, s in zip(group["runs"], recs, group_summaries, strict=True):
-            label = (r.sweep or {}).get("label", Path(rel).parent.name)
-            index[rel] = {"label": label, "seed": r.seed, "dir": rel, "summary": s}
+        for run, s in zip(runs, group_summaries, strict=True):
+            index[str(run.out.relative_to(root))] = _entry(root, run, s)
         summaries += group_summaries
-        distributed.barrier("group done")
-        _check_shared(root, runs, rundir.SUMMARY)
         if main:
             rundir.write_index(root, list(index.values()))
     return {"sweep": True, "summaries": summaries}
