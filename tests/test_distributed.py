@@ -16,6 +16,7 @@ import pytest
 import test_sweep as sweep_tests
 
 from ddpg_jax import cli
+from ddpg_jax.host.checkpoint import latest_env_steps
 
 CHILD = Path(__file__).with_name("child.py")
 SMALL = [x for x in sweep_tests.SMALL if not x.startswith("total_steps=")]  # each test sets its own
@@ -116,11 +117,15 @@ def test_a_process_that_dies_stops_the_other_with_one_line(tmp_path):
     code, _, err = finish(procs[:1], timeout=120)[0]  # bounded: no hang until the runtime's timeouts
     assert "ddpg-jax: stopped: a process of the sweep went away" in err, err[-3000:]
     procs[1].wait()
-    # a relaunch of both resumes from the last checkpoint
-    ok(finish(cluster(["resume", str(out), "--no-progress"])))
+    # a relaunch of both resumes from the last checkpoint (to two chunks past it: resuming all 78
+    # would time orbax's multi-process saves, not the resume)
+    done = latest_env_steps(out / "groups" / "g0")
+    assert done is not None and done < 20_000
+    total = str(done + 2 * 256)
+    ok(finish(cluster(["resume", str(out), "--total-steps", total, "--no-progress"])))
     for seed in (0, 5):  # one run of each process: every chunk once
         steps = [x["step"] for x in lines(out / "runs" / "base" / f"seed_{seed}")]
-        assert steps == [256 + 256 * (c + 1) for c in range(78)]
+        assert steps == list(range(512, done + 2 * 256 + 1, 256))
 
 
 def test_a_process_that_never_joins_and_mismatched_arguments(tmp_path):
