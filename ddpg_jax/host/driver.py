@@ -41,7 +41,15 @@ from envs import pixels
 
 def enable_compilation_cache(path: str | None = None) -> str:
     """Turn on JAX's persistent compilation cache in `$DDPG_JAX_CACHE/xla` (default
-    ~/.cache/ddpg-jax/xla), beside the program cache (`host.program_cache`)."""
+    ~/.cache/ddpg-jax/xla), beside the program cache (`host.program_cache`); returns its directory.
+
+    Once per process: JAX opens its persistent cache at the first compile and never moves it, and
+    the directory set is part of every compile's cache key — so a second run in the same process
+    (a notebook, a test, a sweep's next group) keeps the first directory rather than missing every
+    entry under a new one."""
+    current = jax.config.jax_compilation_cache_dir
+    if current:
+        return current
     path = path or str(cache_root() / "xla")
     Path(path).mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
