@@ -105,6 +105,23 @@ def test_two_processes_equal_one_and_resume_equals_uninterrupted(tmp_path):
             assert json.loads((run / "summary.json").read_text())["env_steps"] == 768
 
 
+def test_a_model_based_sweep_over_two_processes_equals_one(tmp_path):
+    """Model-based NAF's plug-in decides some branches once for all runs (a collective over the run
+    axis): over two processes its sweep still equals the one-process sweep on four devices, bitwise."""
+    from test_imagination import SWEEP_SETS, T_SWEEP
+
+    sets = [x for item in SWEEP_SETS for x in ("--set", item)]
+    argv = ["sweep", "--env", "linear", "--algo", "naf", "--model-based", "--seeds", "3", "--no-progress"]
+    probe = f"linear:{T_SWEEP}"
+    ok(finish([start([*argv, "--out", str(tmp_path / "one"), *sets], devices=4, probe=probe)]))
+    ok(finish(cluster([*argv, "--out", str(tmp_path / "two"), *sets], probe=probe)))
+    for seed in range(3):
+        run = f"runs/base/seed_{seed}"
+        two = lines(tmp_path / "two" / run)
+        assert len(two) == 2 and two == lines(tmp_path / "one" / run), seed
+        assert two[-1]["mb/imagined_updates"] > 0  # the plug-in ran: imagination rollouts were used
+
+
 def test_a_process_that_dies_stops_the_other_with_one_line(tmp_path):
     out = tmp_path / "killed"
     procs = cluster(sweep_argv(out, 20_000))  # 78 chunks of 256 env steps, a checkpoint after each
