@@ -45,7 +45,8 @@ def test_batched_episodes_equal_solo(pendulum, batched):
     keys = jax.random.split(jax.random.key(1), EPISODES)
     settings = costs.settings_for("pendulum_swingup")
     x0 = jax.vmap(pendulum.model.init)(keys)[1:2]
-    solo, _ = planner.compiled_episodes(pendulum, settings, STEPS, x0.shape, x0.dtype)(x0)
+    compiled = planner.compiled_episodes(pendulum, settings, STEPS, x0.shape, x0.dtype)
+    solo, _ = compiled(x0, planner.episode_keys(jax.random.key(1), EPISODES)[1][1:2])
     np.testing.assert_allclose(float(solo[0]), batched[1], atol=2.0)
 
 

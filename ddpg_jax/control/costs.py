@@ -14,7 +14,12 @@ cos θ ≥ cos 30°, reacher's "finger inside the target") the reward is an indi
 everywhere, so its gradient — all iLQR sees — is zero far from the target. Those tasks get a smooth
 `shape` (see `SHAPES` and the comments in `SETTINGS`).
 
-Public: `PlanSettings`, `SETTINGS`, `SHAPES`, `settings_for`, `task_problem`.
+A sampling stage (MPPI or CEM, `control.sampling`) may improve each control step's plan before
+iLQR does; it needs no gradient, so its cost may weigh in the task's reward itself, indicator or not:
+
+    sampler's cost   l_s(x, u, t) = w_c · l(x, u, t) − w_sr · reward(x, u)   t < H,   w_c · l(x, H)
+
+Public: `PlanSettings`, `SETTINGS`, `SHAPES`, `settings_for`, `task_problem`, `sampling_cost`.
 """
 
 from __future__ import annotations
@@ -108,6 +113,24 @@ class PlanSettings:
     """w_T, weight of the shaped cost at the end of the horizon."""
     control_weight: float = 0.0
     """w_u, weight of |u|² per stage."""
+    sampling_iterations: int = 0
+    """Sampling iterations per control step before the iLQR ones (0: no sampling, iLQR alone)."""
+    samples: int = 64
+    """K, control sequences rolled out per sampling iteration (the noise-free plan among them)."""
+    sampling_std: float = 0.3
+    """σ, std of the Gaussian noise on each control of a sampled sequence."""
+    temperature: float = 0.1
+    """λ of MPPI's weights softmax(−(C − min C)/λ), in units of the sampler's cost."""
+    sampling_method: str = "mppi"
+    """"mppi" or "cem" (`control.sampling.METHODS`)."""
+    elites: int = 8
+    """E, CEM's elites (unused by MPPI)."""
+    noise_knots: int = 0
+    """P, knots the sampler's noise is interpolated from (0: white noise per control step)."""
+    sampling_reward_weight: float = 0.0
+    """w_sr, weight of −reward in the sampler's cost (module docstring)."""
+    sampling_cost_weight: float = 1.0
+    """w_c, weight of the planner's cost l in the sampler's cost."""
 
     def horizon(self, dt: float) -> int:
         return max(1, round(self.horizon_seconds / dt))
@@ -143,8 +166,11 @@ SETTINGS: dict[str, PlanSettings] = {
         shape_weight=1.0,
         terminal_weight=5.0,
     ),
-    # reward = 1[finger within target radius]: flat → shaped by the finger-to-target distance alone
-    # (the weakest of the four planners; what else was tried is in RESULTS.md, "Planner costs").
+    # reward = 1[finger within target radius]: flat → shaped by the finger-to-target distance alone.
+    # iLQR on it alone stalls in some episodes (arm folded the wrong way round the target: 196–980 over
+    # 8 episodes); one MPPI iteration of 64 per step first, on the same cost, gets those out (what was
+    # tried: benchmarks/planner_sampling_cpu.md; before it RESULTS.md, "Planner costs"). The reward in
+    # the sampler's cost changed nothing measured, so it stays out.
     "reacher_easy": PlanSettings(
         horizon_seconds=0.4,
         iterations_per_step=1,
@@ -154,20 +180,33 @@ SETTINGS: dict[str, PlanSettings] = {
         shape_weight=1.0,
         terminal_weight=5.0,
         control_weight=0.01,
+        sampling_iterations=1,
+        samples=64,
+        sampling_std=0.3,
+        temperature=0.1,
     ),
     # reward = linear ramp in forward speed on [0, 10], flat outside: shaped by −(root forward velocity),
     # which is the torso's speed up to the centre-of-mass offset; the reward itself is left out of the
-    # cost (its speed sensor would put the physics' kinematics in the cost's Hessian). A weak "1" (the
-    # anchors table of RESULTS.md).
+    # cost (its speed sensor would put the physics' kinematics in the cost's Hessian). iLQR on it, one
+    # iteration a step, ran at 0.19 reward per step (contacts stall its gradients). Sampling alone, three
+    # CEM iterations of 64 sequences with noise from 4 knots, σ 0.8, ran at 0.44 per step over the first
+    # 200 steps on a CPU and 0.55 over steps 100–200, once running (two MPPI iterations: ≤ 0.41;
+    # benchmarks/planner_sampling_cpu.md), and compiles no iLQR at all.
     "cheetah_run": PlanSettings(
         horizon_seconds=0.3,
-        iterations_per_step=1,
-        initial_iterations=10,
+        iterations_per_step=0,
+        initial_iterations=0,
         reward_weight=0.0,
         shape="cheetah",
         shape_weight=0.1,
         terminal_weight=0.5,
         control_weight=0.01,
+        sampling_iterations=3,
+        samples=64,
+        sampling_std=0.8,
+        sampling_method="cem",
+        elites=8,
+        noise_knots=4,
     ),
 }
 
@@ -203,3 +242,21 @@ def task_problem(model, settings: PlanSettings, H: int, dt: float):
         return jnp.where(t >= H, settings.terminal_weight * s, stage)
 
     return dynamics, cost, model.dynamics
+
+
+@functools.cache
+def sampling_cost(model, settings: PlanSettings, H: int, dt: float):
+    """The sampler's cost l_s(x, u, t) of the module docstring (`task_problem`'s cost when w_c = 1
+    and w_sr = 0, the same function object)."""
+    _, cost, _ = task_problem(model, settings, H, dt)
+    w_c, w_r = settings.sampling_cost_weight, settings.sampling_reward_weight
+    if w_c == 1.0 and w_r == 0.0:
+        return cost
+
+    def sampled(x, u, t):
+        c = w_c * cost(x, u, t) if w_c != 0.0 else jnp.zeros((), x.dtype)
+        if w_r == 0.0:
+            return c
+        return jnp.where(t >= H, c, c - w_r * model.reward(x, u))
+
+    return sampled

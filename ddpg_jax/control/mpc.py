@@ -2,6 +2,8 @@
 
 MPC (`mpc`): one `lax.scan` over control steps; each step warm-starts `ilqr` from the previous plan
 shifted by one step (and the previous μ, Δ), runs `iterations_per_step` iterations, applies U[0].
+With `sampling_iterations` > 0 the shifted plan is first improved by that many MPPI or CEM
+iterations (`control.sampling`), which seed the iLQR iterations (0 of them: sampling MPC alone).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from jax import lax
 
 from ddpg_jax.control.derivatives import Cost, Dynamics
 from ddpg_jax.control.ilqr import Options, Reason, check_bounds, check_static, make_options, solve
+from ddpg_jax.control.sampling import METHODS, improve
 
 _SHIFT_FILLS = ("last", "zero")
 
@@ -31,6 +34,17 @@ class MPCResult(NamedTuple):
     iterations: jax.Array  # [steps]  iterations each solve ran
     reason: jax.Array  # [steps]      `Reason` of each solve
     plan: jax.Array  # [H, m]         shifted plan after the last step (warm start to go on)
+
+
+class _Solved(NamedTuple):
+    """What a step reads of a solve, when sampling alone made the plan."""
+
+    U: jax.Array
+    cost: jax.Array
+    mu: jax.Array
+    iterations: jax.Array
+    reason: jax.Array
+    delta: jax.Array
 
 
 def mpc(
@@ -49,6 +63,15 @@ def mpc(
     upper: jax.Array | float | None = 1.0,
     regularization: str = "state",
     qp_iterations: int = 20,
+    sampling_iterations: int = 0,
+    samples: int = 64,
+    sampling_std: float | jax.Array = 0.3,
+    temperature: float | jax.Array = 0.1,
+    sampling_method: str = "mppi",
+    elites: int = 8,
+    noise_knots: int = 0,
+    sampling_cost: Cost | None = None,
+    key: jax.Array | None = None,
     **solver: float | jax.Array,
 ) -> MPCResult:
     """Receding-horizon iLQR: at each control step warm-start from the shifted previous plan, run
@@ -61,6 +84,14 @@ def mpc(
     the first solve and the per-step ones share one compiled solve (the scan's step −1), so the
     program holds the dynamics three times (rollout, linearisation, line search) plus the plant.
 
+    Sampling (`sampling_iterations` > 0): before each solve, the first one included, the plan is
+    improved by `control.sampling.improve` (one vmapped rollout, a fourth copy of the dynamics), whose
+    best sequence never costs more than the shifted plan; iLQR then starts from it. With
+    `iterations_per_step` = `initial_iterations` = 0 no iLQR is compiled at all (sampling MPC; mu,
+    iterations are then 0 and reason MAX_ITERATIONS). Control step s draws its samples from
+    `split(key, steps)[s]` (from `split(key, steps + 1)[s + 1]` when there is a first solve, whose
+    key is the [0] one). With sampling off nothing of it is traced: the episode is exactly the iLQR one.
+
     Args:
       dynamics, cost: the model and cost as for `ilqr`; `t` is the time within the horizon.
       x0: [n] or a batch [B, n] of initial states.
@@ -72,6 +103,13 @@ def mpc(
       initial_iterations: iterations of a first solve from U_init before the first control (0: none).
       shift_fill: "last" or "zero", how the freed last control of the shifted plan is filled.
       lower, upper, regularization, qp_iterations: as for `ilqr` (bounds must broadcast to [H, m]).
+      sampling_iterations: sampling iterations per solve (0: off; then `iterations_per_step` ≥ 1).
+      samples, sampling_std, temperature, sampling_method, elites, noise_knots: `improve`'s K, σ, λ,
+        method, E and knots.
+      sampling_cost: the sampler's cost (same signature as `cost`; default `cost`): it needs no
+        gradient, so an indicator reward is fine here.
+      key: PRNG key, required with sampling: one key, or [B] keys for a batch of B episodes (one key
+        is split B ways; episode i with key i equals its solo run).
       **solver: `ilqr`'s traced options but `delta_init` (cost_tol, grad_tol, mu_init, mu_min,
         mu_max, mu_factor, alphas, accept_ratio), with its defaults.
 
@@ -81,10 +119,16 @@ def mpc(
     check_static(iterations_per_step, regularization, qp_iterations)
     if shift_fill not in _SHIFT_FILLS:
         raise ValueError(f"shift_fill={shift_fill!r}; expected one of {_SHIFT_FILLS}")
+    sampling = not isinstance(sampling_iterations, bool) and isinstance(sampling_iterations, int)
+    sampling = sampling and sampling_iterations > 0
     for name, v, low in (
         ("steps", steps, 1),
-        ("iterations_per_step", iterations_per_step, 1),
+        ("iterations_per_step", iterations_per_step, 0 if sampling else 1),
         ("initial_iterations", initial_iterations, 0),
+        ("sampling_iterations", sampling_iterations, 0),
+        ("samples", samples, 2),
+        ("elites", elites, 1),
+        ("noise_knots", noise_knots, 0),
     ):
         if not isinstance(v, int) or isinstance(v, bool) or v < low:
             raise ValueError(f"{name}={v!r}; expected an int >= {low}")
@@ -99,6 +143,13 @@ def mpc(
         U_init = jnp.broadcast_to(U_init[..., None, :], (*U_init.shape[:-1], horizon, U_init.shape[-1]))
     elif U_init.ndim - per_episode != 2:
         raise ValueError(f"U_init must be [H, m], [B, H, m] or [m], got shape {U_init.shape}")
+    if sampling_method not in METHODS or elites > samples:
+        raise ValueError(
+            f"sampling_method={sampling_method!r}, elites={elites}, samples={samples}; "
+            f"expected one of {METHODS} and elites <= samples"
+        )
+    if sampling and key is None:
+        raise ValueError("sampling_iterations > 0 needs a PRNG key")
     if per_episode and U_init.shape[0] != x0.shape[0]:
         raise ValueError(f"x0 has {x0.shape[0]} episodes but U_init has {U_init.shape[0]}")
     if horizon is not None and U_init.shape[-2] != horizon:
@@ -109,6 +160,24 @@ def mpc(
     if "delta_init" in solver:
         raise TypeError("mpc starts every episode with delta_init = 1; it is not an option here")
     opts = make_options(dtype, **solver)
+    sampler = None
+    if sampling:
+        key = jnp.asarray(key)
+        if not jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+            key = jax.random.wrap_key_data(key)
+        if batched and key.ndim == 0:
+            key = jax.random.split(key, x0.shape[0])
+        if key.shape != (x0.shape[:1] if batched else ()):
+            raise ValueError(f"key must be one key or [{x0.shape[0]}] keys, got shape {key.shape}")
+        sampler = (
+            sampling_iterations,
+            samples,
+            sampling_method,
+            elites,
+            noise_knots,
+            cost if sampling_cost is None else sampling_cost,
+        )
+        scales = (jnp.asarray(sampling_std, dtype), jnp.asarray(temperature, dtype))
     run = partial(
         _mpc,
         dynamics,
@@ -123,7 +192,13 @@ def mpc(
         shift_fill=shift_fill,
         regularization=regularization,
         qp_iterations=qp_iterations,
+        sampler=sampler,
     )
+    if sampling:
+        run = partial(run, scales=scales)
+        if batched:
+            return jax.vmap(run, in_axes=(0, 0 if per_episode else None, 0))(x0, U_init, key)
+        return run(x0, U_init, key)
     if batched:
         return jax.vmap(run, in_axes=(0, 0 if per_episode else None))(x0, U_init)
     return run(x0, U_init)
@@ -141,6 +216,7 @@ def mpc(
         "shift_fill",
         "regularization",
         "qp_iterations",
+        "sampler",
     ),
 )
 def _mpc(
@@ -148,6 +224,7 @@ def _mpc(
     cost,
     x0,
     U,
+    key=None,
     *,
     lower,
     upper,
@@ -159,8 +236,11 @@ def _mpc(
     shift_fill,
     regularization,
     qp_iterations,
+    sampler=None,
+    scales=None,
 ) -> MPCResult:
-    """One MPC episode on checked arguments (x0 [n], U [H, m])."""
+    """One MPC episode on checked arguments (x0 [n], U [H, m]; with `sampler` = (iterations,
+    samples, method, elites, knots, cost) and `scales` = (σ, λ), a key [])."""
     if plant is None:
         plant = lambda x, u: dynamics(x, u, jnp.int32(0))
     solve_from = partial(
@@ -181,13 +261,36 @@ def _mpc(
     first = 1 if initial_iterations > 0 else 0
     most = max(initial_iterations, iterations_per_step)
 
-    def step(carry, i):
+    def step(carry, inp):
         x, U, mu, delta = carry
+        i, step_key = inp if sampler else (inp, None)
         warm = i < 0  # the first solve
         iterations = jnp.where(warm, initial_iterations, iterations_per_step)
-        res = solve_from(
-            x, U, opts=opts._replace(mu_init=mu, delta_init=delta), max_iterations=most, limit=iterations
-        )
+        if sampler:
+            s_iterations, samples, method, elites, knots, s_cost = sampler
+            sampled = improve(
+                dynamics,
+                s_cost,
+                x,
+                U,
+                step_key,
+                iterations=s_iterations,
+                samples=samples,
+                std=scales[0],
+                temperature=scales[1],
+                method=method,
+                elites=elites,
+                knots=knots,
+                lower=lower,
+                upper=upper,
+            )
+            U = sampled.U
+        if most == 0:  # sampling MPC: no iLQR in the program
+            res = _Solved(sampled.U, sampled.cost, mu, jnp.int32(0), jnp.int32(Reason.MAX_ITERATIONS), delta)
+        else:
+            res = solve_from(
+                x, U, opts=opts._replace(mu_init=mu, delta_init=delta), max_iterations=most, limit=iterations
+            )
         failed = res.reason == Reason.MU_MAX  # start the next solve afresh
         mu, delta = jnp.where(failed, opts.mu_init, res.mu), jnp.where(failed, opts.delta_init, res.delta)
         u = res.U[0]
@@ -206,6 +309,9 @@ def _mpc(
         return (x_next, U_next, mu, delta), out
 
     init = (x0, U, opts.mu_init, opts.delta_init)
-    (xT, plan, _, _), outs = lax.scan(step, init, jnp.arange(-first, steps, dtype=jnp.int32))
+    xs = jnp.arange(-first, steps, dtype=jnp.int32)
+    if sampler:
+        xs = (xs, jax.random.split(key, steps + first))
+    (xT, plan, _, _), outs = lax.scan(step, init, xs)
     X, U, c, pc, mus, its, reasons = (o[first:] for o in outs)
     return MPCResult(jnp.concatenate([X, xT[None]]), U, c, pc, mus, its, reasons, plan)

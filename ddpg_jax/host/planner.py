@@ -5,10 +5,16 @@ where R_iLQG is the return of a planner that knows the true dynamics and reward,
 return of the uniform random policy. Here the planner is receding-horizon iLQR (`control.mpc`, Tassa,
 Erez, Todorov 2012) on `env.model`, with the per-task costs and settings of `control.costs`:
 warm-started from the previous plan shifted by one step, `iterations_per_step` iLQR iterations per
-control step (after `initial_iterations` at the first), many episodes at once with `vmap`.
+control step (after `initial_iterations` at the first), many episodes at once with `vmap`. Where a
+task's settings ask for it (`sampling_iterations` > 0), each step's plan is first improved by MPPI or
+CEM (`control.sampling`) on the sampler's cost (`costs.sampling_cost`), then by iLQR.
 
-Public: `plan_returns`, `plan_with_timing`, `compiled_episodes`, `initial_states`, `random_returns`,
-`plan_anchors`, `anchor_record`, `write_anchors` (the `plan` command), `describe`, `ANCHORS_FORMAT`.
+Keys: episode i starts from `model.init(split(key, B)[i])` and samples with `split(fold_in(key, 1),
+B)[i]`, so the initial states do not depend on whether the planner samples.
+
+Public: `plan_returns`, `plan_with_timing`, `compiled_episodes`, `episode_keys`, `initial_states`,
+`random_returns`, `plan_anchors`, `anchor_record`, `write_anchors` (the `plan` command), `describe`,
+`ANCHORS_FORMAT`.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ import numpy as np
 
 import envs
 from ddpg_jax.config import ConfigError
-from ddpg_jax.control.costs import PlanSettings, settings_for, task_problem
+from ddpg_jax.control.costs import PlanSettings, sampling_cost, settings_for, task_problem
 from ddpg_jax.control.mpc import mpc
 from ddpg_jax.host.rundir import write_json
 
@@ -42,12 +48,25 @@ def _check(env, episodes: int, steps: int | None) -> int:
 
 
 def _episode_fn(env, settings: PlanSettings, steps: int):
-    """x0 [B, n] -> (returns [B], executed controls [B, steps, m]); pure and jittable."""
+    """(x0 [B, n], keys [B]) -> (returns [B], executed controls [B, steps, m]); pure and jittable.
+    The keys seed the sampler (unused when `settings.sampling_iterations` is 0)."""
     model = env.model
     H = settings.horizon(env.spec.dt)
     dynamics, cost, plant = task_problem(model, settings, H, env.spec.dt)
+    sampler = {}
+    if settings.sampling_iterations > 0:
+        sampler = {
+            "sampling_iterations": settings.sampling_iterations,
+            "samples": settings.samples,
+            "sampling_std": settings.sampling_std,
+            "temperature": settings.temperature,
+            "sampling_method": settings.sampling_method,
+            "elites": settings.elites,
+            "noise_knots": settings.noise_knots,
+            "sampling_cost": sampling_cost(model, settings, H, env.spec.dt),
+        }
 
-    def run(x0):  # noqa: D401
+    def run(x0, keys):  # noqa: D401
         res = mpc(
             dynamics,
             cost,
@@ -58,6 +77,7 @@ def _episode_fn(env, settings: PlanSettings, steps: int):
             iterations_per_step=settings.iterations_per_step,
             plant=plant,
             initial_iterations=settings.initial_iterations,
+            **({**sampler, "key": keys} if sampler else {}),
         )
         rewards = jax.vmap(jax.vmap(model.reward))(res.X[:, :-1], res.U)
         return jnp.sum(rewards, axis=-1), res.U
@@ -67,9 +87,16 @@ def _episode_fn(env, settings: PlanSettings, steps: int):
 
 @functools.cache
 def compiled_episodes(env, settings: PlanSettings, steps: int, shape, dtype):
-    """The compiled `x0 [B, n] -> (returns [B], controls [B, steps, m])` for batch `shape`, cached."""
+    """The compiled `(x0 [B, n], keys [B]) -> (returns [B], controls [B, steps, m])` for batch
+    `shape`, cached; `keys` (typed PRNG keys) seed the sampler, if any (`episode_keys`)."""
     run = jax.jit(_episode_fn(env, settings, steps))
-    return run.lower(jax.ShapeDtypeStruct(shape, dtype)).compile()
+    keys = jax.eval_shape(lambda: jax.random.split(jax.random.key(0), shape[0]))
+    return run.lower(jax.ShapeDtypeStruct(shape, dtype), keys).compile()
+
+
+def episode_keys(key: jax.Array, episodes: int) -> tuple[jax.Array, jax.Array]:
+    """(initial-state keys [B], sampler keys [B]) of `plan_returns(env, B, key)` (module docstring)."""
+    return jax.random.split(key, episodes), jax.random.split(jax.random.fold_in(key, 1), episodes)
 
 
 def plan_returns(
@@ -80,7 +107,7 @@ def plan_returns(
     Args:
       env: an `envs.Env`.
       episodes: number of episodes, run together under `vmap` (each equals its solo run).
-      key: PRNG key; episode i starts from `model.init(split(key, episodes)[i])`.
+      key: PRNG key; episode i starts from `model.init(split(key, episodes)[i])` (`episode_keys`).
       settings: planner settings (default `settings_for(env.spec.name)`).
       steps: control steps per episode (default `spec.episode_length`).
     """
@@ -97,12 +124,13 @@ def plan_with_timing(env, episodes: int, key: jax.Array, settings: PlanSettings 
     """`plan_returns` and {"compile_seconds", "run_seconds"} of its compile (0 when cached) and run."""
     settings = settings_for(env.spec.name) if settings is None else settings
     steps = _check(env, episodes, steps)
-    x0 = initial_states(env.model)(jax.random.split(key, episodes))
+    init_keys, sample_keys = episode_keys(key, episodes)
+    x0 = initial_states(env.model)(init_keys)
     t0 = time.perf_counter()
     compiled = compiled_episodes(env, settings, steps, x0.shape, x0.dtype)
     compile_s = time.perf_counter() - t0  # 0 when this (task, settings, steps, batch) ran before
     t0 = time.perf_counter()
-    returns, _ = jax.block_until_ready(compiled(x0))
+    returns, _ = jax.block_until_ready(compiled(x0, sample_keys))
     run_s = time.perf_counter() - t0
     return np.asarray(returns, np.float64), {"compile_seconds": compile_s, "run_seconds": run_s}
 

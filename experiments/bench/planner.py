@@ -20,6 +20,15 @@ holds an exclusive `flock` on PATH, so nothing else holding that lock (for examp
 started under the same lock) runs beside it, while the compiles need no lock.
 ``--anchors DIR`` also writes `DIR/<task>.json` in `ddpg-jax plan`'s anchors format (what
 `ddpg-jax score --anchors DIR` reads). ``--tiny`` runs the pendulum for a few steps on a CPU.
+
+Settings compared (issue #23): ``--variant TASK:NAME:FIELD=VALUE,...`` (repeatable) plays TASK with
+its `costs.SETTINGS` changed in those `PlanSettings` fields (``TASK:NAME:`` alone: unchanged), one
+row per variant; ``--compare`` plays the variants of `COMPARE` (the iLQR baseline and the sampling
+settings of benchmarks/planner_sampling_cpu.md), e.g. full episodes on a GPU::
+
+    python -m experiments.bench.planner --compare --episodes 8 --json planner_sampling.json
+
+Anchors (``--anchors``) are written for the unchanged settings only.
 """
 
 from __future__ import annotations
@@ -36,44 +45,84 @@ from pathlib import Path
 from experiments.bench.common import Rows
 
 TASKS = "pendulum_swingup,cartpole_swingup,reacher_easy,cheetah_run"
+_PURE = "iterations_per_step=0,initial_iterations=0"  # sampling MPC alone: no iLQR compiled
+COMPARE = (
+    "reacher_easy:ilqr:sampling_iterations=0",
+    "reacher_easy:shipped:",
+    "reacher_easy:mppi2x64:sampling_iterations=2,samples=64," + _PURE,
+    "cheetah_run:ilqr:sampling_iterations=0",
+    "cheetah_run:shipped:",
+    "cheetah_run:mppi2x64:sampling_iterations=2,samples=64,sampling_std=0.5," + _PURE,
+    "cheetah_run:mppi2x64k4:sampling_iterations=2,samples=64,sampling_std=0.5,noise_knots=4," + _PURE,
+    "cheetah_run:cem3x64k4:sampling_iterations=3,samples=64,sampling_std=0.5,noise_knots=4,"
+    "sampling_method=cem,elites=8," + _PURE,
+    "cheetah_run:mppi2x64k4+ilqr:sampling_iterations=2,samples=64,sampling_std=0.5,noise_knots=4",
+    "pendulum_swingup:shipped:",
+    "pendulum_swingup:mppi1x32+ilqr:sampling_iterations=1,samples=32,sampling_std=0.5",
+    "cartpole_swingup:shipped:",
+    "cartpole_swingup:mppi1x32+ilqr:sampling_iterations=1,samples=32,sampling_std=0.5",
+)
 
 
-def prepare_all(envs_: dict, episodes: int, random_episodes: int, keys: dict, steps: dict):
-    """In one thread per task: compile its planner program and its initial states, and play the random
-    episodes (compile included; not timed for the table). Returns ({task: planner compile seconds},
-    {task: (random returns, seconds)}, wall seconds)."""
-    import jax
+def parse_variant(text: str):
+    """'TASK:NAME:FIELD=VALUE,...' -> (task, name, {field: value}) with values of the fields' types."""
+    import dataclasses
 
     from ddpg_jax.control import costs
+
+    task, name, fields = (text.split(":", 2) + ["", ""])[:3]
+    if not task or not name:
+        raise SystemExit(f"--variant {text!r}; expected TASK:NAME:FIELD=VALUE,...")
+    types = {f.name: type(f.default) for f in dataclasses.fields(costs.PlanSettings)}
+    changes = {}
+    for item in filter(None, fields.split(",")):
+        field, _, value = item.partition("=")
+        if field not in types:
+            raise SystemExit(f"--variant {text!r}: unknown field {field!r}; expected one of {sorted(types)}")
+        changes[field] = types[field](value)
+    return task, name, changes
+
+
+def prepare_all(envs_: dict, jobs: list, episodes: int, random_episodes: int, keys: dict, steps: dict):
+    """In one thread per job (task, variant, settings): compile its planner program and its initial
+    states, and (the task's first job) play the random episodes (compile included; not timed for the
+    table). Returns ({(task, variant): planner compile seconds}, {task: (random returns, seconds)},
+    wall seconds)."""
+    import jax
+
     from ddpg_jax.host import planner
 
-    seconds: dict[str, float] = {}
+    seconds: dict[tuple, float] = {}
     random: dict[str, tuple] = {}
-    errors: dict[str, BaseException] = {}
+    errors: dict[tuple, BaseException] = {}
+    firsts = {}
+    for task, variant, _ in jobs:
+        firsts.setdefault(task, variant)
 
-    def one(task):
+    def one(task, variant, settings):
         try:
             env = envs_[task]
             plan_key, random_key = keys[task]
             t = time.perf_counter()
             x0 = planner.initial_states(env.model)(jax.random.split(plan_key, episodes))
-            planner.compiled_episodes(env, costs.settings_for(task), steps[task], x0.shape, x0.dtype)
-            seconds[task] = time.perf_counter() - t
-            t = time.perf_counter()
-            returns = planner.random_returns(env, random_episodes, random_key, steps[task])
-            random[task] = (returns, time.perf_counter() - t)
+            planner.compiled_episodes(env, settings, steps[task], x0.shape, x0.dtype)
+            seconds[task, variant] = time.perf_counter() - t
+            if firsts[task] == variant:
+                t = time.perf_counter()
+                returns = planner.random_returns(env, random_episodes, random_key, steps[task])
+                random[task] = (returns, time.perf_counter() - t)
         except BaseException as err:  # noqa: BLE001 - re-raised in the main thread
-            errors[task] = err
+            errors[task, variant] = err
 
     t = time.perf_counter()
-    threads = [threading.Thread(target=one, args=(task,)) for task in envs_]
+    threads = [threading.Thread(target=one, args=job) for job in jobs]
     for th in threads:
         th.start()
     for th in threads:
         th.join()
     if errors:
-        task, err = next(iter(errors.items()))
-        raise RuntimeError(f"preparing the planner of {task} failed") from err
+        (task, variant), err = next(iter(errors.items()))
+        raise RuntimeError(f"preparing the planner of {task} ({variant}) failed") from err
     return seconds, random, time.perf_counter() - t
 
 
@@ -104,10 +153,14 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--anchors", type=Path, default=None, help="also write DIR/<task>.json anchors")
     p.add_argument("--lock", type=Path, default=None, help="flock held during each task's timed part")
+    p.add_argument("--variant", action="append", default=[], help="TASK:NAME:FIELD=VALUE,... (repeatable)")
+    p.add_argument("--compare", action="store_true", help="play the variants of COMPARE")
     args = p.parse_args(argv)
     if args.tiny:
         args.tasks = "pendulum_swingup" if args.tasks == p.get_default("tasks") else args.tasks
         args.episodes, args.random_episodes, args.steps = 2, 4, args.steps or 8
+
+    import dataclasses
 
     import jax
     import mujoco
@@ -118,7 +171,15 @@ def main(argv=None) -> int:
     from ddpg_jax.host import planner
     from ddpg_jax.host.rundir import write_json
 
-    tasks = [t for t in args.tasks.split(",") if t]
+    variants = [parse_variant(v) for v in ([*COMPARE] if args.compare else []) + args.variant]
+    if variants:
+        tasks = list(dict.fromkeys(task for task, _, _ in variants))
+        jobs = [(t, n, dataclasses.replace(costs.settings_for(t), **c)) for t, n, c in variants]
+    else:
+        tasks = [t for t in args.tasks.split(",") if t]
+        jobs = [(t, "default", costs.settings_for(t)) for t in tasks]
+    if len({(t, n) for t, n, _ in jobs}) < len(jobs):
+        raise SystemExit("two variants of one task share a name")
     envs_ = {t: envs.make(t) for t in tasks}
     keys = {t: jax.random.split(jax.random.key(args.seed)) for t in tasks}  # (planner, random), as `plan`
     steps = {t: args.steps or envs_[t].spec.episode_length for t in tasks}
@@ -131,15 +192,16 @@ def main(argv=None) -> int:
         "random_episodes": args.random_episodes,
         "repeats": args.repeats,
         "tasks": tasks,
+        "variants": [f"{t}:{n}" for t, n, _ in jobs],
         "seed": args.seed,
     }
     rows = Rows(args.json, meta, hide=("returns", "settings"))
     compile_s, randoms, meta["compile_wall_s"] = prepare_all(
-        envs_, args.episodes, args.random_episodes, keys, steps
+        envs_, jobs, args.episodes, args.random_episodes, keys, steps
     )
-    print(f"compiled {len(tasks)} planner programs in {meta['compile_wall_s']:.1f} s (parallel)", flush=True)
-    for task in tasks:
-        env, settings = envs_[task], costs.settings_for(task)
+    print(f"compiled {len(jobs)} planner programs in {meta['compile_wall_s']:.1f} s (parallel)", flush=True)
+    for task, variant, settings in jobs:
+        env = envs_[task]
         runs, returns = [], None
         with exclusive(args.lock) as waited:
             started = time.time()
@@ -154,17 +216,19 @@ def main(argv=None) -> int:
         row = {
             "figure": "planner",
             "task": task,
+            "variant": variant,
             "episode_steps": steps[task],
             "horizon_s": settings.horizon_seconds,
             "horizon_steps": settings.horizon(env.spec.dt),
             "iterations_per_step": settings.iterations_per_step,
+            "sampling": _sampling(settings),
             "episodes": args.episodes,
             "planner_mean": float(np.mean(returns)),
             "planner_std": float(np.std(returns)),
             "random_mean": float(np.mean(rand)),
             "random_std": float(np.std(rand)),
             "random_episodes": args.random_episodes,
-            "compile_s": compile_s[task],
+            "compile_s": compile_s[task, variant],
             "run_s": run_s,
             "run_s_all": runs,
             "ms_per_control_step": run_s / steps[task] * 1e3,
@@ -176,7 +240,7 @@ def main(argv=None) -> int:
             "settings": settings.to_json(),
         }
         rows.emit(row)
-        if args.anchors:
+        if args.anchors and settings == costs.settings_for(task):
             timing = {"compile_seconds": row["compile_s"], "run_seconds": run_s}
             record = planner.anchor_record(env, settings, steps[task], returns, timing, rand, random_s)
             args.anchors.mkdir(parents=True, exist_ok=True)
@@ -185,6 +249,8 @@ def main(argv=None) -> int:
             )
     head = [
         "task",
+        "variant",
+        "sampling",
         "iLQG return",
         "random return",
         "H (steps)",
@@ -197,6 +263,8 @@ def main(argv=None) -> int:
     for r in rows.rows:
         cells = [
             r["task"],
+            r["variant"],
+            r["sampling"],
             f"{r['planner_mean']:.1f} ± {r['planner_std']:.1f}",
             f"{r['random_mean']:.1f} ± {r['random_std']:.1f}",
             r["horizon_steps"],
@@ -207,6 +275,16 @@ def main(argv=None) -> int:
         ]
         print("| " + " | ".join(map(str, cells)) + " |")
     return 0
+
+
+def _sampling(settings) -> str:
+    """One cell: the sampler of `settings` ("-" when off), e.g. "mppi 2×64 σ0.3 λ0.1 r1"."""
+    s = settings
+    if s.sampling_iterations == 0:
+        return "-"
+    scale = f"λ{s.temperature:g}" if s.sampling_method == "mppi" else f"E{s.elites}"
+    cost = f" r{s.sampling_reward_weight:g}/c{s.sampling_cost_weight:g}"
+    return f"{s.sampling_method} {s.sampling_iterations}×{s.samples} σ{s.sampling_std:g} {scale}{cost}"
 
 
 if __name__ == "__main__":
