@@ -80,7 +80,8 @@ class Config:
     eval_every: int = 10_000
     """Environment steps between evaluations of the deterministic policy; also the chunk length."""
     eval_episodes: int = 10
-    """Separate evaluation environments, one episode each, per evaluation."""
+    """Separate evaluation environments, one episode each, per evaluation (0: one per training env,
+    `num_envs` of them: the evaluation then replays the training step's trace, a shorter compile)."""
     checkpoint_every: int = 5
     """Save a checkpoint every this many chunks (and at the end)."""
     keep_checkpoints: int = 3
@@ -131,6 +132,11 @@ class Config:
     def num_chunks(self) -> int:
         learn_iters = max(0, math.ceil(self.total_steps / self.num_envs) - self.warmup_iterations)
         return max(1, math.ceil(learn_iters / self.steps_per_chunk))
+
+    @property
+    def eval_envs(self) -> int:
+        """Episodes (parallel envs) per evaluation: `eval_episodes`, or `num_envs` for 0."""
+        return self.eval_episodes or self.num_envs
 
     @property
     def image_shape(self) -> tuple[int, ...]:
@@ -262,7 +268,6 @@ def validate(cfg: Config, hp: HParams) -> None:
         "replay_capacity",
         "updates_per_step",
         "eval_every",
-        "eval_episodes",
         "policy_delay",
         "checkpoint_every",
         "keep_checkpoints",
@@ -271,6 +276,8 @@ def validate(cfg: Config, hp: HParams) -> None:
         value = getattr(cfg, name)
         if value < 1:
             raise ConfigError(f"{name}={value}; must be >= 1")
+    if cfg.eval_episodes < 0:
+        raise ConfigError(f"eval_episodes={cfg.eval_episodes}; must be >= 0 (0: num_envs)")
     if cfg.naf_precision_noise_after < -1:
         raise ConfigError(
             f"naf_precision_noise_after={cfg.naf_precision_noise_after}; must be >= -1 (-1: off)"

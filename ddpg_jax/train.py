@@ -229,7 +229,7 @@ def make_train(
     def evaluate(state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
         eval_key, episodes_key = jax.random.split(state.eval_key)
         metrics = evaluate_policy(
-            env, agent, state.agent, episodes_key, cfg.eval_episodes, hp, episode_length(cfg, env)
+            env, agent, state.agent, episodes_key, cfg.eval_envs, hp, episode_length(cfg, env)
         )
         return state._replace(eval_key=eval_key), metrics
 
@@ -350,9 +350,11 @@ def evaluate_policy(
         alive = alive * (1.0 - (states.terminated | states.truncated).astype(jnp.float32))
         return (states, alive, ret, disc), None
 
-    zeros = jnp.zeros((episodes,), jnp.float32)
+    # The carry is derived from `states` so that, under the host's vmap over runs, it is batched
+    # from the start: scan's batching rule then batches the body (the physics) once, not twice.
+    zeros = jnp.zeros_like(states.reward, jnp.float32)
     (_, _, ret, disc), _ = jax.lax.scan(
-        one, (states, jnp.ones((episodes,)), zeros, zeros), jnp.arange(episode_length, dtype=jnp.float32)
+        one, (states, zeros + 1.0, zeros, zeros), jnp.arange(episode_length, dtype=jnp.float32)
     )
     return {
         "eval/episodic_return": jnp.mean(ret),

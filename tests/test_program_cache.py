@@ -18,9 +18,10 @@ import jax
 import jax.numpy as jnp
 import pytest
 
+import envs
 from ddpg_jax import cli
 from ddpg_jax.config import Config, MBConfig
-from ddpg_jax.host import program_cache, programs
+from ddpg_jax.host import program_cache, programs, task
 
 TINY = [
     "num_envs=4",
@@ -88,6 +89,8 @@ def test_a_second_run_loads_every_program_and_equals_the_first(tmp_path, cold, c
     assert len(list((cache_dir / "programs").glob("*.prog"))) == 4
     second, err = train(tmp_path / "b", capsys)
     assert lowerings == []  # nothing traced
+    assert len(list((cache_dir / "programs").glob("*.task"))) == 1  # the task's spec, recorded cold
+    assert "loaded the task" not in err  # nor the task built: its spec came from the record
     for name in programs.NAMES:
         assert f"pendulum_swingup: {name} loaded from the program cache" in err
     assert second == cold[1]  # bitwise, every metric of every chunk
@@ -132,10 +135,34 @@ def test_a_corrupt_entry_warns_and_is_traced_again(tmp_path, cold, cache_dir, lo
     warnings = [line for line in err.splitlines() if "warning: program cache entry" in line]
     assert len(warnings) == 1 and victim.name in warnings[0] and "checksum" in warnings[0]
     assert len(lowerings) == 1  # that one program, traced again and rewritten
+    assert "pendulum_swingup: loaded the task" in err  # built for the trace, after the record
     assert second == cold[1]
     lowerings.clear()
     train(tmp_path / "c", capsys)
     assert lowerings == []
+
+
+def test_a_task_record_stands_in_for_the_task_until_it_is_used(tmp_path):
+    """`host.task`: the first run of a config builds and records its task; a later one gets the
+    record (spec, origin) and builds the task only when something else is asked of it; a record
+    that disagrees with the built task is an error; another builder's tasks are never recorded."""
+    cache, cfg, built = program_cache.ProgramCache(tmp_path), Config(env="pendulum_swingup"), []
+
+    def build(c):
+        built.append(c.env)
+        return envs.make(c.env)
+
+    env = task.make(cfg, cache, build, record=True)
+    later = task.make(cfg, cache, build, record=True)
+    assert not isinstance(env, task.Deferred) and isinstance(later, task.Deferred) and len(built) == 1
+    assert later.spec == env.spec and task.origin(later) == envs.origin(env) and not later.loaded
+    assert later.model is env.model and later.loaded and len(built) == 2  # built on first use
+    other = dataclasses.replace(cfg, batch_size=7)
+    assert not isinstance(task.make(other, cache, build, record=False), task.Deferred)
+    assert not isinstance(task.make(other, cache, build, record=False), task.Deferred)  # not recorded
+    cache.store_task(task.task_key(cfg), envs.origin(env), dataclasses.replace(env.spec, obs_dim=4))
+    with pytest.raises(RuntimeError, match="cache clear"):
+        task.make(cfg, cache, build, record=True).reset(jax.random.key(0))
 
 
 def test_every_key_part_changes_the_key(monkeypatch):

@@ -9,7 +9,7 @@ import pytest
 from probes import Probe
 
 from ddpg_jax import ddpg
-from ddpg_jax.config import Config, HParams
+from ddpg_jax.config import Config, ConfigError, HParams, validate
 from ddpg_jax.train import make_train
 
 GAMMA = 0.9
@@ -118,6 +118,21 @@ def test_chunk_traces_once_and_same_seed_same_metrics():
         for k in ma:
             np.testing.assert_array_equal(ma[k], mb[k])
     assert a[-1]["losses/critic_loss"] != c[-1]["losses/critic_loss"]
+
+
+def test_eval_episodes_zero_plays_one_episode_per_training_env():
+    """eval_episodes=0 is num_envs episodes: the evaluation of eval_episodes=num_envs, bitwise."""
+    cfg, hp = probe_cfg(eval_episodes=0)
+    assert cfg.eval_envs == cfg.num_envs == 8 and probe_cfg()[0].eval_envs == 4
+    validate(cfg, hp)
+    with pytest.raises(ConfigError, match="eval_episodes=-1"):
+        validate(probe_cfg(eval_episodes=-1)[0], hp)
+    zero, eight = (make_train(probe_cfg(eval_episodes=n)[0], Probe("obs")) for n in (0, 8))
+    state = jax.jit(zero.init)(jax.random.key(0), hp)
+    (_, a), (_, b) = jax.jit(zero.evaluate)(state, hp), jax.jit(eight.evaluate)(state, hp)
+    assert a["eval/returns"].shape == (8,)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
 
 
 def test_truncation_bootstraps_and_termination_does_not():

@@ -28,12 +28,19 @@ import numpy as np
 import envs
 from ddpg_jax import agents
 from ddpg_jax.config import Config, ConfigError, HParams, MBConfig, validate
-from ddpg_jax.host import distributed, programs, rundir
+from ddpg_jax.host import distributed, programs, rundir, task
 from ddpg_jax.host.checkpoint import Checkpointer, has_checkpoint
-from ddpg_jax.host.logger import Logger, NonFiniteError, first_non_finite, log_line, progress_bar, to_host
+from ddpg_jax.host.logger import (
+    Logger,
+    NonFiniteError,
+    first_non_finite,
+    log_line,
+    progress_bar,
+    say,
+    to_host,
+)
 from ddpg_jax.host.plots import plot_run
 from ddpg_jax.host.program_cache import ProgramCache, cache_root
-from ddpg_jax.host.programs import say
 from ddpg_jax.model_based import make_plugin
 from ddpg_jax.train import RUN_AXIS, Trainer, make_train
 from envs import pixels
@@ -68,6 +75,16 @@ def make_env(cfg: Config):
         return env
     except ValueError as err:
         raise ConfigError(str(err).splitlines()[0]) from None
+
+
+_OWN_MAKE_ENV = make_env  # tests substitute `make_env`; only this one's tasks are recorded
+
+
+def load_task(cfg: Config, *, program_cache: bool = True) -> Any:
+    """The env of a run of `cfg`: `make_env(cfg)`, or a `host.task.Deferred` stand-in (its spec,
+    the real task built on first use) when the program cache recorded this config's task."""
+    cache = ProgramCache(enabled=program_cache)
+    return task.make(cfg, cache, make_env, record=make_env is _OWN_MAKE_ENV)
 
 
 def build_trainer(cfg: Config, env: Any, mb: MBConfig | None = None) -> Trainer:
@@ -142,7 +159,7 @@ def train_run(
     out = Path(out)
     if resume and not has_checkpoint(out):
         raise ConfigError(f"{out} holds no checkpoint to resume from")
-    env = make_env(cfg)
+    env = load_task(cfg, program_cache=program_cache)
     build_trainer(cfg, env, mb)  # validates the model-based options before anything is written
     spec = RunSpec(seed=seed, hp=hp, out=out)
     if total_env_steps(cfg) != cfg.total_steps and not resume:

@@ -1,5 +1,5 @@
 """What the host does with a chunk's metrics: the non-finite guard, metrics.jsonl and TensorBoard
-lines, and the progress bar."""
+lines, and the progress bar; and the one-line status messages before it (`say`)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,11 @@ import jax
 import numpy as np
 
 from ddpg_jax.host.rundir import METRICS, TENSORBOARD
+
+
+def say(line: str) -> None:
+    """One status line on stderr (the progress bar's stream), so a long compile is never silent."""
+    print(line, file=sys.stderr, flush=True)
 
 
 class NonFiniteError(RuntimeError):

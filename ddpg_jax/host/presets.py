@@ -61,10 +61,13 @@ def fast(env: str, algo: str = "ddpg") -> tuple[Config, HParams]:
         critic_hidden=(256, 256),
         norm="layer",
         noise="gaussian",
-        # An evaluation (8 episodes of 1 000 sequential steps, ~0.4 s on an H100) costs more than
-        # 10 K env steps of training on cartpole: every 30 K it costs less (issue #19).
+        # An evaluation (1 000 sequential steps, ~0.4 s on an H100 whatever the env count) costs
+        # more than 10 K env steps of training on cartpole: every 30 K it costs less (issue #19).
+        # One episode per training env: on the GPU 128 cost what 8 did, and the evaluation replays
+        # the chunk's batched physics instead of tracing it again (4.5 s of cartpole's cold start).
+        # The CPU default job (`make train`) evaluates 8.
         eval_every=30_000,
-        eval_episodes=8,
+        eval_episodes=0,
     )
     # Learning rates 1e-3 and tau 0.01: on the CPU default job (150 K steps, seed 0) these reached
     # 689 where 3e-4 / 0.005 (the setting of the GPU rows in RESULTS.md) peaked at 237.

@@ -22,6 +22,9 @@ XLA flags and the JAX options that change lowering; the device kind, platform ve
 Tasks that are not from the registry (a user's own object) are not cached: nothing in the key would
 say what their code is.
 
+Beside the programs, a config's task is recorded (`<key>.task`: its origin and `EnvSpec`, see
+`host.task`), so that a warm start neither imports the simulator's task suite nor loads the model.
+
 Safe by construction: an entry is `MAGIC`, the SHA-256 of its payload, then the payload (a pickle of
 the serialised `jax.export.Exported` and its input and output trees). One that fails the checksum or
 does not load is named in one warning line, traced again and rewritten — never run. Entries are written to a
@@ -49,6 +52,9 @@ import jax
 MAGIC = b"ddpg-jax program 2\n"
 PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "playground", "flax", "optax", "numpy")
 STATS = "stats.jsonl"
+# Config fields only the host reads (how many chunks, how often to checkpoint): not in the key, so
+# a longer run, or a resume to more steps, loads the programs of a shorter one.
+HOST_ONLY = {"total_steps": 0, "checkpoint_every": 1, "keep_checkpoints": 1}
 
 
 def cache_root() -> Path:
@@ -106,6 +112,11 @@ def program_key(name: str, parts: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(record, sort_keys=True, default=str).encode()).hexdigest()
 
 
+def config_part(cfg: Any) -> Any:
+    """The static `Config` as a key part: every field but the host-only ones (`HOST_ONLY`)."""
+    return describe(dataclasses.replace(cfg, **HOST_ONLY))
+
+
 def describe(value: Any) -> Any:
     """A JSON-able description of configs, specs and abstract arrays, for `program_key`'s parts."""
     if dataclasses.is_dataclass(value):
@@ -140,9 +151,27 @@ class ProgramCache:
         """(Exported, input tree, output tree) stored under `key`, or None (a miss; a bad entry warns)."""
         if not self.enabled:
             return None
-        path = self.path(key)
+        entry = self._read(self.path(key), name, lambda p: (jax.export.deserialize(bytearray(p[0])), *p[1:]))
+        (self.misses if entry is None else self.hits).append(name)
+        return entry
+
+    def store(self, key: str, exported: Any, in_tree: Any, out_tree: Any) -> None:
+        """Write a `jax.export.Exported` and its trees under `key` atomically (temporary file, rename)."""
+        if self.enabled:
+            self._write(self.path(key), (bytes(exported.serialize()), in_tree, out_tree))
+
+    def load_task(self, key: str) -> tuple[dict[str, Any], Any] | None:
+        """(origin, EnvSpec) of the task recorded under `key` (`host.task`), or None."""
+        path = self.directory / f"{key}.task"
+        return self._read(path, "task", tuple) if self.enabled and path.is_file() else None
+
+    def store_task(self, key: str, origin: dict[str, Any], spec: Any) -> None:
+        if self.enabled:
+            self._write(self.directory / f"{key}.task", (origin, spec))
+
+    def _read(self, path: Path, name: str, parse) -> Any:
+        """`parse` of the payload stored at `path`; None when absent, or bad (one warning line)."""
         if not path.is_file():
-            self.misses.append(name)
             return None
         try:
             blob = path.read_bytes()
@@ -151,27 +180,20 @@ class ProgramCache:
             digest, payload = blob[len(MAGIC) :].split(b"\n", 1)
             if hashlib.sha256(payload).hexdigest().encode() != digest:
                 raise ValueError("checksum mismatch (truncated or corrupt)")
-            blob, in_tree, out_tree = pickle.loads(payload)
-            entry = (jax.export.deserialize(bytearray(blob)), in_tree, out_tree)
+            return parse(pickle.loads(payload))
         except Exception as err:  # noqa: BLE001 - any bad entry is recompiled, never run
             print(
                 f"ddpg-jax: warning: program cache entry {path.name} ({name}) unusable: {err}; recompiling",
                 file=sys.stderr,
             )
-            self.misses.append(name)
             return None
-        self.hits.append(name)
-        return entry
 
-    def store(self, key: str, exported: Any, in_tree: Any, out_tree: Any) -> None:
-        """Write a `jax.export.Exported` and its trees under `key` atomically (temporary file, rename)."""
-        if not self.enabled:
-            return
-        payload = pickle.dumps((bytes(exported.serialize()), in_tree, out_tree))
+    def _write(self, path: Path, value: Any) -> None:
+        payload = pickle.dumps(value)
         blob = MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload
-        tmp = self.path(key).with_suffix(f".{os.getpid()}.{time.monotonic_ns()}.tmp")
+        tmp = path.with_suffix(f".{os.getpid()}.{time.monotonic_ns()}.tmp")
         tmp.write_bytes(blob)
-        tmp.replace(self.path(key))
+        tmp.replace(path)
 
     def record(self, run: str) -> None:
         """Append this process's hits and misses to the directory's stats (for `ddpg-jax cache info`)."""

@@ -14,25 +14,21 @@ Sharded over several devices the programs are jitted directly (no export, no pro
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import os
-import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
 import jax
 
-import envs
 from ddpg_jax.config import Config, MBConfig
-from ddpg_jax.host.program_cache import ProgramCache, describe, program_key
+from ddpg_jax.host import task
+from ddpg_jax.host.logger import say
+from ddpg_jax.host.program_cache import ProgramCache, config_part, describe, program_key
 from ddpg_jax.train import RUN_AXIS, Trainer
 
 NAMES = ("init", "warmup", "chunk", "evaluate")
-# Config fields only the host reads (how many chunks, how often to checkpoint): not in the key, so
-# a longer run, or a resume to more steps, loads the programs of a shorter one.
-HOST_ONLY = {"total_steps": 0, "checkpoint_every": 1, "keep_checkpoints": 1}
 DONATED = ("warmup", "chunk")  # the carry is donated: it is replaced by the output
 
 
@@ -44,11 +40,6 @@ class Programs(NamedTuple):
     abstract: Any  # the carry's ShapeDtypeStructs, [W, ...]
     seconds: float  # loading or tracing, and compiling, all four
     loaded: tuple[str, ...]  # the names that came from the program cache
-
-
-def say(line: str) -> None:
-    """One status line on stderr (the progress bar's stream), so a long compile is never silent."""
-    print(line, file=sys.stderr, flush=True)
 
 
 def build(
@@ -65,11 +56,11 @@ def build(
     t0 = time.perf_counter()
     if sharding is not None:
         return _sharded(trainer, keys, hps, sharding, t0)
-    origin = envs.origin(env)
+    origin = task.origin(env)
     keyed = {}
     if cache.enabled and origin is not None:
         parts = {
-            "config": describe(dataclasses.replace(cfg, **HOST_ONLY)),
+            "config": config_part(cfg),
             "model_based": describe(mb),
             "task": describe(origin),
             "spec": describe(env.spec),
@@ -93,7 +84,7 @@ def build(
         if "init" in exported:
             abstract = _abstract(exported["init"])
         else:
-            abstract = jax.eval_shape(jax.vmap(trainer.init), keys, hps)
+            abstract = jax.eval_shape(_function("init", trainer), keys, hps)
         for name in traced:
             exported[name] = _export(name, trainer, keys, hps, abstract)
             if name in keyed:
@@ -112,11 +103,10 @@ def build(
 
 
 def _function(name: str, trainer: Trainer):
-    if name == "init":
-        return jax.vmap(trainer.init)
-    if name == "evaluate":
-        return jax.vmap(trainer.evaluate)
-    return jax.vmap(trainer.warmup if name == "warmup" else trainer.chunk, axis_name=RUN_AXIS)
+    """Program `name` vmapped over runs. Every program names the run axis alike: JAX caches the
+    physics batched over runs by (trace, axis size, axis name), so an evaluation over as many envs
+    as training (`eval_episodes=0`) replays the chunk's batched step rather than batching it again."""
+    return jax.vmap(getattr(trainer, name), axis_name=RUN_AXIS)
 
 
 def _export(name: str, trainer: Trainer, keys, hps, abstract) -> tuple[Any, Any, Any]:

@@ -68,7 +68,7 @@ def run_sweep(
             hp = base_hp._replace(**t_point)
             validate(cfg, hp)
             points.append((t_point, hp))
-        env_ = driver.make_env(cfg)
+        env_ = driver.load_task(cfg, program_cache=program_cache)
         trainer = driver.build_trainer(cfg, env_, mb)
         sizes = _group_sizes(cfg, mb, env_, trainer, points[0][1], len(points) * seeds, memory_limit_gb)
         plan.append((s_point, cfg, mb, points, env_, sizes))
@@ -268,7 +268,7 @@ def _resume_sweep(root: Path, total_steps: int | None, progress: bool, program_c
                     rundir.truncate_metrics(root / rel, -1)  # nothing was logged before its first save
         distributed.barrier("group records")
         runs = [driver.RunSpec(r.seed, r.hp, root / rel) for r, rel in zip(recs, group["runs"], strict=True)]
-        env = driver.make_env(cfg)
+        env = driver.load_task(cfg, program_cache=program_cache)
         group_summaries = _drive_group(
             root, group, cfg, env, runs, recs[0].mb, started, progress, program_cache
         )

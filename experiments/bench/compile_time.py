@@ -139,6 +139,9 @@ def breakdown(env_name: str, algo: str, preset: str, sets: list[str], total_step
     validate(cfg, hp)
     cache_dir = enable_compilation_cache()
     t = time.perf_counter()
+    jax.devices()  # the backend's start (CUDA's on a GPU), apart from the task's load
+    backend_s = time.perf_counter() - t
+    t = time.perf_counter()
     env = make_env(cfg)
     trainer = build_trainer(cfg, env)
     env_s = time.perf_counter() - t
@@ -175,6 +178,7 @@ def breakdown(env_name: str, algo: str, preset: str, sets: list[str], total_step
         "device": str(jax.devices()[0].device_kind),
         "cache_dir": cache_dir,
         "import_s": import_s,
+        "backend_s": backend_s,
         "env_s": env_s,
         "trace_export_total_s": sum(p["trace_export_s"] for p in programs.values()),
         "load_total_s": sum(p.get("load_s", 0.0) for p in programs.values()),
