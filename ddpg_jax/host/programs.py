@@ -5,9 +5,10 @@ threads, from XLA's persistent cache when it has them).
 Each is the trainer's function vmapped over the run axis (named `train.RUN_AXIS`, so that a plug-in
 can take a `lax.cond` branch once for all runs) and jitted, with the carry donated to the warm-up
 and the chunk. Every program goes through `jax.export` — traced to StableHLO on flat leaves — whether
-or not the cache is on, so a run from the cache runs the very program a run without it does. When
-all four load from the cache nothing is traced: the carry's abstract shapes are the init program's
-outputs. One status line per program says where it came from and how long it took.
+or not the cache is on, so a run from the cache runs the very program a run without it does. The
+carry's abstract shapes are always the init program's outputs (exported first, or loaded): nothing
+traces init a second time, and when all four load from the cache nothing is traced. One status line
+per program says where it came from and how long it took.
 
 Sharded over several devices the programs are jitted directly (no export, no program cache).
 """
@@ -81,11 +82,8 @@ def build(
     if traced:
         t = time.perf_counter()
         say(f"{cfg.env}: tracing {', '.join(traced)} for {keys.shape[0]} run(s) × {cfg.num_envs} env(s) …")
-        if "init" in exported:
-            abstract = _abstract(exported["init"])
-        else:
-            abstract = jax.eval_shape(_function("init", trainer), keys, hps)
-        for name in traced:
+        for name in traced:  # in NAMES' order: init first, whose outputs are the carry's shapes
+            abstract = _abstract(exported["init"]) if "init" in exported else None
             exported[name] = _export(name, trainer, keys, hps, abstract)
             if name in keyed:
                 cache.store(keyed[name], *exported[name])

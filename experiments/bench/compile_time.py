@@ -147,15 +147,13 @@ def breakdown(env_name: str, algo: str, preset: str, sets: list[str], total_step
     env_s = time.perf_counter() - t
     keys = jnp.stack([jax.random.key(0)])
     hps = stack_hparams([hp])
-    t = time.perf_counter()
-    abstract = jax.eval_shape(jax.vmap(trainer.init), keys, hps)
-    programs = {"eval_shape": {"trace_export_s": time.perf_counter() - t, "compile_s": 0.0}}
+    programs, abstract = {}, None  # as `programs.build` does: the carry's shapes from init's outputs
     cache = ProgramCache(tempfile.mkdtemp(prefix="ddpg-breakdown-"))  # entries of its own
-    inputs = {"init": (keys, hps), **{name: (abstract, hps) for name in P.NAMES[1:]}}
     lowered = {}
     for name in P.NAMES:
         t = time.perf_counter()
         entry = P._export(name, trainer, keys, hps, abstract)
+        abstract = P._abstract(entry) if name == "init" else abstract
         programs[name] = {"trace_export_s": time.perf_counter() - t}
         key = f"breakdown-{name}"
         cache.store(key, *entry)
@@ -163,7 +161,7 @@ def breakdown(env_name: str, algo: str, preset: str, sets: list[str], total_step
         entry = cache.load(name, key)
         programs[name]["load_s"] = time.perf_counter() - t
         t = time.perf_counter()
-        lowered[name] = P._callable(name, entry, inputs[name])
+        lowered[name] = P._callable(name, entry, (keys, hps) if name == "init" else (abstract, hps))
         programs[name]["lower_exported_s"] = time.perf_counter() - t
     for name, low in lowered.items():
         t = time.perf_counter()

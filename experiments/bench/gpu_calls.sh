@@ -3,6 +3,7 @@
 # call cut short keeps the rows written so far ($OUT/*.json). Run from the repository root on the
 # device image with the wheels carried (../shared/device/README.md), e.g.
 #   bash experiments/bench/gpu_calls.sh traced cartpole cheetah_noscore      # issue #19, ~600 s
+#   bash experiments/bench/gpu_calls.sh start autotune                         # issue #19, ~480 s
 #   bash experiments/bench/gpu_calls.sh recipe_cp                              # issue #20, ~450 s
 #   bash experiments/bench/gpu_calls.sh pixels_cp                              # issue #22, ~560 s
 #   bash experiments/bench/gpu_calls.sh anchors                                # issue #23, ~560 s
@@ -25,6 +26,9 @@ for job in "$@"; do
         --candidate "big_c51=num_envs=1024,updates_per_step=4,batch_size=4096,eval_every=100000,n_step=3,noise_sigma_min=0.05,noise_sigma_max=0.4,distributional=true,v_min=0,v_max=100,bf16=true" \
         --candidate "mid=num_envs=512,updates_per_step=8,batch_size=1024,eval_every=60000,n_step=3,noise_sigma_min=0.05,noise_sigma_max=0.4" \
         --json $OUT/recipe_cartpole.json 2>&1 | tail -8 ;;
+    start) timeout 150 python3 -m experiments.bench.compile_time --env cartpole_swingup --warm-runs 2 --breakdown --json $OUT/start_cartpole.json 2>&1 | tail -12
+        timeout 230 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 2 --breakdown --json $OUT/start_cheetah.json 2>&1 | tail -12 ;;
+    autotune) XLA_FLAGS=--xla_gpu_autotune_level=0 timeout 120 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 0 --json $OUT/start_cheetah_autotune0.json 2>&1 | tail -6 ;;
     cartpole_min) timeout 200 python3 -m experiments.bench.compile_time --env cartpole_swingup --warm-runs 1 --json $OUT/compile_cartpole.json 2>&1 | tail -12 ;;
     pixels_cp) timeout 560 python3 -m experiments.bench.recipe --env cartpole_swingup --threshold 800 --seeds 2 --max-seconds 240 --after 1 \
         --candidate "pixels=pixels=true" --json $OUT/pixels_cartpole.json 2>&1 | tail -8 ;;
