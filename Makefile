@@ -4,9 +4,9 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 # The default job: DDPG (fast preset) on cartpole_swingup, sized for a 2-core CPU in ~10 minutes. On
-# the CPU an evaluation costs less than the training between two, so it evaluates every 10 K steps,
-# 8 episodes (the preset's one per env, 128, is for the GPU, where they cost what 8 do).
-TRAIN_ARGS ?= --env cartpole_swingup --algo ddpg --preset fast --seed 0 --total-steps 150000 --set eval_every=10000 --set eval_episodes=8 --out runs/default --overwrite
+# the CPU an evaluation (8 episodes there) costs less than the training between two, so it
+# evaluates every 10 K steps.
+TRAIN_ARGS ?= --env cartpole_swingup --algo ddpg --preset fast --seed 0 --total-steps 150000 --set eval_every=10000 --out runs/default --overwrite
 
 .PHONY: install train test lint bench clean
 

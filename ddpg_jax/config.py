@@ -31,6 +31,7 @@ PRESETS = ("paper", "fast", "td3")
 MODELS = ("tvlg", "nn")
 ILQG_MODELS = ("fitted", "true")
 ILQG_COSTS = ("shaped", "reward")
+EVAL_EPISODES_CPU = 8  # eval_episodes=0 (auto) on the CPU: at most this many (`Config.eval_envs`)
 
 
 class ConfigError(ValueError):
@@ -80,8 +81,8 @@ class Config:
     eval_every: int = 10_000
     """Environment steps between evaluations of the deterministic policy; also the chunk length."""
     eval_episodes: int = 10
-    """Separate evaluation environments, one episode each, per evaluation (0: one per training env,
-    `num_envs` of them: the evaluation then replays the training step's trace, a shorter compile)."""
+    """Separate evaluation environments, one episode each, per evaluation (0: auto, `eval_envs`: one
+    per training env on a GPU, which shares the training step's trace; 8 on the CPU)."""
     checkpoint_every: int = 5
     """Save a checkpoint every this many chunks (and at the end)."""
     keep_checkpoints: int = 3
@@ -133,10 +134,14 @@ class Config:
         learn_iters = max(0, math.ceil(self.total_steps / self.num_envs) - self.warmup_iterations)
         return max(1, math.ceil(learn_iters / self.steps_per_chunk))
 
-    @property
-    def eval_envs(self) -> int:
-        """Episodes (parallel envs) per evaluation: `eval_episodes`, or `num_envs` for 0."""
-        return self.eval_episodes or self.num_envs
+    def eval_envs(self, backend: str) -> int:
+        """Episodes (parallel envs) per evaluation on `backend` ("cpu", "gpu", …): `eval_episodes`;
+        for 0 (auto) `num_envs` on an accelerator, where 1 000 steps of them cost what 1 000 steps of
+        8 do and the evaluation replays the training step's trace, and on the CPU, where every
+        episode costs its physics, at most `EVAL_EPISODES_CPU`."""
+        if self.eval_episodes:
+            return self.eval_episodes
+        return min(self.num_envs, EVAL_EPISODES_CPU) if backend == "cpu" else self.num_envs
 
     @property
     def image_shape(self) -> tuple[int, ...]:

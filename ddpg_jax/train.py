@@ -127,6 +127,7 @@ def make_train(
     )
     noise = make_noise(cfg.noise, act_dim, sigma_range=cfg.noise_sigma_range)
     reset_envs, step_envs = envs.batched(env)  # one flat env axis under the host's run vmap
+    eval_envs = cfg.eval_envs(jax.default_backend())
     # Keys split per iteration: the plug-in's comes last and only when there is one, so the plain
     # loop's streams do not depend on plug-ins existing.
     extra = 0 if plugin is None else 1
@@ -229,7 +230,7 @@ def make_train(
     def evaluate(state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
         eval_key, episodes_key = jax.random.split(state.eval_key)
         metrics = evaluate_policy(
-            env, agent, state.agent, episodes_key, cfg.eval_envs, hp, episode_length(cfg, env)
+            env, agent, state.agent, episodes_key, eval_envs, hp, episode_length(cfg, env)
         )
         return state._replace(eval_key=eval_key), metrics
 

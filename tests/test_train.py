@@ -121,9 +121,12 @@ def test_chunk_traces_once_and_same_seed_same_metrics():
 
 
 def test_eval_episodes_zero_plays_one_episode_per_training_env():
-    """eval_episodes=0 is num_envs episodes: the evaluation of eval_episodes=num_envs, bitwise."""
+    """eval_episodes=0 (auto) is num_envs episodes on a GPU, at most 8 on the CPU; here (the CPU,
+    8 envs) it is the evaluation of eval_episodes=8, bitwise."""
     cfg, hp = probe_cfg(eval_episodes=0)
-    assert cfg.eval_envs == cfg.num_envs == 8 and probe_cfg()[0].eval_envs == 4
+    assert cfg.eval_envs("gpu") == probe_cfg(eval_episodes=0, num_envs=128)[0].eval_envs("cpu") == 8
+    assert probe_cfg(eval_episodes=0, num_envs=128)[0].eval_envs("gpu") == 128
+    assert probe_cfg()[0].eval_envs("gpu") == probe_cfg()[0].eval_envs("cpu") == 4
     validate(cfg, hp)
     with pytest.raises(ConfigError, match="eval_episodes=-1"):
         validate(probe_cfg(eval_episodes=-1)[0], hp)

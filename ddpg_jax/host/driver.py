@@ -28,7 +28,7 @@ import numpy as np
 import envs
 from ddpg_jax import agents
 from ddpg_jax.config import Config, ConfigError, HParams, MBConfig, validate
-from ddpg_jax.host import distributed, programs, rundir, task
+from ddpg_jax.host import distributed, program_cache, programs, rundir, task
 from ddpg_jax.host.checkpoint import Checkpointer, has_checkpoint
 from ddpg_jax.host.logger import (
     Logger,
@@ -43,7 +43,6 @@ from ddpg_jax.host.plots import plot_run
 from ddpg_jax.host.program_cache import ProgramCache, cache_root
 from ddpg_jax.model_based import make_plugin
 from ddpg_jax.train import RUN_AXIS, Trainer, make_train
-from envs import pixels
 
 
 def enable_compilation_cache(path: str | None = None) -> str:
@@ -70,7 +69,9 @@ def make_env(cfg: Config):
     overrides = {"episode_length": cfg.episode_length} if cfg.episode_length and not cfg.pixels else {}
     try:
         env = envs.make(cfg.env, **overrides)
-        if cfg.pixels:
+        if cfg.pixels:  # imported here: the renderer pulls in MuJoCo's MJX (~1 s) for pixel runs only
+            from envs import pixels
+
             env = pixels.make(env, size=cfg.pixel_size, frames=cfg.frames, episode_length=cfg.episode_length)
         return env
     except ValueError as err:
@@ -108,7 +109,6 @@ def prepare_dir(out: str | Path, *, overwrite: bool) -> Path:
 
 def versions() -> dict[str, str]:
     import flax
-    import mujoco
     import optax
 
     return {
@@ -116,7 +116,7 @@ def versions() -> dict[str, str]:
         "jax": jax.__version__,
         "flax": flax.__version__,
         "optax": optax.__version__,
-        "mujoco": mujoco.__version__,
+        "mujoco": program_cache.versions()["mujoco"],  # not imported: a warm start needs no simulator
         "device": str(jax.devices()[0].device_kind),
         "backend": jax.default_backend(),
     }

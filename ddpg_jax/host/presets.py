@@ -63,9 +63,9 @@ def fast(env: str, algo: str = "ddpg") -> tuple[Config, HParams]:
         noise="gaussian",
         # An evaluation (1 000 sequential steps, ~0.4 s on an H100 whatever the env count) costs
         # more than 10 K env steps of training on cartpole: every 30 K it costs less (issue #19).
-        # One episode per training env: on the GPU 128 cost what 8 did, and the evaluation replays
-        # the chunk's batched physics instead of tracing it again (4.5 s of cartpole's cold start).
-        # The CPU default job (`make train`) evaluates 8.
+        # Auto: one episode per training env on the GPU, where 128 cost what 8 did and the
+        # evaluation replays the chunk's batched physics instead of tracing it again (4.5 s of
+        # cartpole's cold start on an H100); 8 on the CPU (`Config.eval_envs`).
         eval_every=30_000,
         eval_episodes=0,
     )

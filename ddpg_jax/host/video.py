@@ -28,7 +28,6 @@ from ddpg_jax.host import driver, rundir
 from ddpg_jax.host.checkpoint import locate
 from ddpg_jax.host.policy import load_policy
 from ddpg_jax.train import episode_length
-from envs import render
 
 MAX_FPS = 50
 _DRAW_BATCH = 64  # frames drawn per compiled call
@@ -75,6 +74,8 @@ def rollout_states(run_dir: str | Path, episodes: int, seed: int) -> tuple[np.nd
 
 def draw(task, xs: np.ndarray, size: int, camera: int | str = 0) -> np.ndarray:
     """Render task states xs [M, n] at size×size: uint8 [M, size, size, 3]."""
+    from envs import render  # here: the renderer imports MuJoCo's MJX (~1 s), which training does not need
+
     renderer = jax.jit(jax.vmap(render.make_renderer(task.physics, width=size, height=size, camera=camera)))
     pad = -len(xs) % _DRAW_BATCH
     padded = np.concatenate([xs, np.repeat(xs[-1:], pad, 0)]) if pad else xs

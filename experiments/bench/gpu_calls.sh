@@ -20,14 +20,17 @@ for job in "$@"; do
     cartpole) timeout 290 python3 -m experiments.bench.compile_time --env cartpole_swingup --warm-runs 2 --breakdown --score 800:300000 --json $OUT/compile_cartpole.json 2>&1 | tail -40 ;;
     cheetah) timeout 560 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 2 --breakdown --score 600:1200000 --json $OUT/compile_cheetah.json 2>&1 | tail -40 ;;
     cheetah_noscore) timeout 230 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 2 --breakdown --json $OUT/compile_cheetah.json 2>&1 | tail -40 ;;
-    recipe_cp) timeout 450 python3 -m experiments.bench.recipe --env cartpole_swingup --threshold 800 --max-seconds 60 --after 2 \
+    recipe_cp) timeout 560 python3 -m experiments.bench.recipe --env cartpole_swingup --threshold 800 --max-seconds 30 --after 2 \
         --candidate "fast=" \
-        --candidate "big=num_envs=1024,updates_per_step=4,batch_size=4096,eval_every=100000,n_step=3,noise_sigma_min=0.05,noise_sigma_max=0.4" \
-        --candidate "big_c51=num_envs=1024,updates_per_step=4,batch_size=4096,eval_every=100000,n_step=3,noise_sigma_min=0.05,noise_sigma_max=0.4,distributional=true,v_min=0,v_max=100,bf16=true" \
-        --candidate "mid=num_envs=512,updates_per_step=8,batch_size=1024,eval_every=60000,n_step=3,noise_sigma_min=0.05,noise_sigma_max=0.4" \
+        --candidate "mid=num_envs=512,updates_per_step=8,batch_size=1024,eval_every=100000,n_step=3,noise_sigma_min=0.05,noise_sigma_max=0.4" \
+        --candidate "big=num_envs=1024,updates_per_step=4,batch_size=4096,eval_every=150000,n_step=3,noise_sigma_min=0.05,noise_sigma_max=0.4" \
+        --candidate "big_c51=num_envs=1024,updates_per_step=4,batch_size=4096,eval_every=150000,n_step=3,noise_sigma_min=0.05,noise_sigma_max=0.4,distributional=true,v_min=0,v_max=100,bf16=true" \
+        --candidate "huge=num_envs=2048,updates_per_step=2,batch_size=8192,eval_every=250000,n_step=3,noise_sigma_min=0.05,noise_sigma_max=0.4,tau=0.05" \
         --json $OUT/recipe_cartpole.json 2>&1 | tail -8 ;;
     start) timeout 150 python3 -m experiments.bench.compile_time --env cartpole_swingup --warm-runs 2 --breakdown --json $OUT/start_cartpole.json 2>&1 | tail -12
         timeout 230 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 2 --breakdown --json $OUT/start_cheetah.json 2>&1 | tail -12 ;;
+    start_short) timeout 130 python3 -m experiments.bench.compile_time --env cartpole_swingup --warm-runs 2 --breakdown --json $OUT/start_cartpole.json 2>&1 | tail -12
+        timeout 170 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 1 --json $OUT/start_cheetah.json 2>&1 | tail -8 ;;
     autotune) XLA_FLAGS=--xla_gpu_autotune_level=0 timeout 120 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 0 --json $OUT/start_cheetah_autotune0.json 2>&1 | tail -6 ;;
     cartpole_min) timeout 200 python3 -m experiments.bench.compile_time --env cartpole_swingup --warm-runs 1 --json $OUT/compile_cartpole.json 2>&1 | tail -12 ;;
     pixels_cp) timeout 560 python3 -m experiments.bench.recipe --env cartpole_swingup --threshold 800 --seeds 2 --max-seconds 240 --after 1 \
