@@ -31,11 +31,14 @@ for job in "$@"; do
     start) timeout 150 python3 -m experiments.bench.compile_time --env cartpole_swingup --warm-runs 2 --breakdown --json $OUT/start_cartpole.json 2>&1 | tail -12
         timeout 230 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 2 --breakdown --json $OUT/start_cheetah.json 2>&1 | tail -12 ;;
     start_cp) timeout 110 python3 -m experiments.bench.compile_time --env cartpole_swingup --warm-runs 1 --json $OUT/start_cartpole.json 2>&1 | tail -5 ;;
-    recipe_cp4) timeout 300 python3 -m experiments.bench.recipe --env cartpole_swingup --threshold 800 --max-seconds 20 --after 2 \
+    recipe_cp4) timeout 250 python3 -m experiments.bench.recipe --env cartpole_swingup --threshold 800 --max-seconds 20 --after 2 \
         --candidate "fast=" \
-        --candidate "mid=num_envs=512,updates_per_step=8,batch_size=1024,eval_every=100000,n_step=3,noise_sigma_min=0.05,noise_sigma_max=0.4" \
         --candidate "big=num_envs=1024,updates_per_step=4,batch_size=4096,eval_every=150000,n_step=3,noise_sigma_min=0.05,noise_sigma_max=0.4" \
         --candidate "huge=num_envs=2048,updates_per_step=2,batch_size=8192,eval_every=250000,n_step=3,noise_sigma_min=0.05,noise_sigma_max=0.4,tau=0.05" \
+        --json $OUT/recipe_cartpole.json 2>&1 | tail -8 ;;
+    recipe_cp2) timeout 170 python3 -m experiments.bench.recipe --env cartpole_swingup --threshold 800 --max-seconds 20 --after 2 \
+        --candidate "fast=" \
+        --candidate "big=num_envs=1024,updates_per_step=4,batch_size=4096,eval_every=150000,n_step=3,noise_sigma_min=0.05,noise_sigma_max=0.4" \
         --json $OUT/recipe_cartpole.json 2>&1 | tail -8 ;;
     start_short) timeout 130 python3 -m experiments.bench.compile_time --env cartpole_swingup --warm-runs 2 --breakdown --json $OUT/start_cartpole.json 2>&1 | tail -12
         timeout 170 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 1 --json $OUT/start_cheetah.json 2>&1 | tail -8 ;;
