@@ -139,11 +139,10 @@ def test_compile_time_breakdown_times_every_program_of_a_run(probe_env):
     of each program `drive` builds, in its order, and totals that are the sums of the programs'."""
     row = compile_time.breakdown("pendulum_swingup", "ddpg", "fast", compile_time.TINY_SETS, 1)
     programs = row["programs"]
-    assert list(programs) == ["eval_shape", "init", "warmup", "chunk", "evaluate"]
-    assert programs["eval_shape"]["compile_s"] == 0.0
-    for name, p in programs.items():
-        timed = ["compile_s", "load_s", "lower_exported_s"] if name != "eval_shape" else []
-        positive(p, "trace_export_s", *timed)
+    assert list(programs) == ["init", "warmup", "chunk", "evaluate"]  # no eval_shape: init's outputs
+    for p in programs.values():
+        positive(p, "trace_export_s", "compile_s", "load_s", "lower_exported_s")
+    assert row["backend_s"] >= 0.0
     positive(row, "import_s", "env_s", "trace_export_total_s", "load_total_s", "compile_total_s")
     assert row["trace_export_total_s"] == pytest.approx(sum(p["trace_export_s"] for p in programs.values()))
     assert row["load_total_s"] == pytest.approx(sum(p.get("load_s", 0) for p in programs.values()))
