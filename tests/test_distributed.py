@@ -89,22 +89,6 @@ def sweep_argv(out, total):
     ]
 
 
-def test_two_processes_equal_one_and_resume_equals_uninterrupted(tmp_path):
-    one = start(sweep_argv(tmp_path / "one", 768), devices=4)
-    ok(finish([one]))
-    ok(finish(cluster(sweep_argv(tmp_path / "two", 768))))
-    ok(finish(cluster(sweep_argv(tmp_path / "part", 512))))
-    ok(finish(cluster(["resume", str(tmp_path / "part"), "--total-steps", "768", "--no-progress"])))
-    for name in ("two", "part"):
-        index = json.loads((tmp_path / name / "index.json").read_text())
-        assert sorted(e["seed"] for e in index) == list(range(SEEDS))  # every seed once, by process 0
-        for seed in range(SEEDS):
-            run = tmp_path / name / "runs" / "base" / f"seed_{seed}"
-            # the same program over the same four devices: every metric bitwise, each chunk once
-            assert lines(run) == lines(tmp_path / "one" / "runs" / "base" / f"seed_{seed}"), (name, seed)
-            assert json.loads((run / "summary.json").read_text())["env_steps"] == 768
-
-
 def test_a_model_based_sweep_over_two_processes_equals_one(tmp_path):
     """Model-based NAF's plug-in decides some branches once for all runs (a collective over the run
     axis): over two processes its sweep still equals the one-process sweep on four devices, bitwise."""
@@ -122,8 +106,12 @@ def test_a_model_based_sweep_over_two_processes_equals_one(tmp_path):
         assert two[-1]["mb/imagined_updates"] > 0  # the plug-in ran: imagination rollouts were used
 
 
-def test_a_process_that_dies_stops_the_other_with_one_line(tmp_path):
-    out = tmp_path / "killed"
+def test_a_process_that_dies_stops_the_other_and_the_resumed_sweep_equals_one_process(tmp_path):
+    """One launch of two processes for three checks: process 1 killed after the first chunk stops
+    process 0 with one line; relaunched, both resume from the last checkpoint; and every run then
+    equals the one-process sweep of four devices, bitwise and each chunk once — the chunks the two
+    processes ran before the kill (uninterrupted) and those after the resume alike."""
+    out = tmp_path / "two"
     procs = cluster(sweep_argv(out, 20_000))  # 78 chunks of 256 env steps, a checkpoint after each
     deadline = time.time() + 240
     first = out / "runs" / "base" / "seed_0" / "metrics.jsonl"  # written by process 0 after a chunk
@@ -135,14 +123,21 @@ def test_a_process_that_dies_stops_the_other_with_one_line(tmp_path):
     assert "ddpg-jax: stopped: a process of the sweep went away" in err, err[-3000:]
     procs[1].wait()
     # a relaunch of both resumes from the last checkpoint (to two chunks past it: resuming all 78
-    # would time orbax's multi-process saves, not the resume)
+    # would time orbax's multi-process saves, not the resume); beside it, the one-process sweep of
+    # that length (the same program over the same four devices)
     done = latest_env_steps(out / "groups" / "g0")
     assert done is not None and done < 20_000
-    total = str(done + 2 * 256)
-    ok(finish(cluster(["resume", str(out), "--total-steps", total, "--no-progress"])))
-    for seed in (0, 5):  # one run of each process: every chunk once
-        steps = [x["step"] for x in lines(out / "runs" / "base" / f"seed_{seed}")]
-        assert steps == list(range(512, done + 2 * 256 + 1, 256))
+    total = done + 2 * 256
+    one = start(sweep_argv(tmp_path / "one", total), devices=4)
+    ok(finish([*cluster(["resume", str(out), "--total-steps", str(total), "--no-progress"]), one]))
+    index = json.loads((out / "index.json").read_text())
+    assert sorted(e["seed"] for e in index) == list(range(SEEDS))  # every seed once, by process 0
+    for seed in range(SEEDS):  # seeds 0-3 on process 0, 4-5 on process 1
+        run = out / "runs" / "base" / f"seed_{seed}"
+        history = lines(run)
+        assert [x["step"] for x in history] == list(range(512, total + 1, 256)), seed  # every chunk once
+        assert history == lines(tmp_path / "one" / "runs" / "base" / f"seed_{seed}"), seed  # bitwise
+        assert json.loads((run / "summary.json").read_text())["env_steps"] == total
 
 
 def test_a_process_that_never_joins_and_mismatched_arguments(tmp_path):

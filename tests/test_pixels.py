@@ -24,16 +24,19 @@ from ddpg_jax.replay import bytes_per_transition, make_replay
 from envs import pixels, render
 
 SIZE, FRAMES = 16, 3
+# The task under the pixels: the pendulum, the cheapest MJX task to compile (a pixel run's programs
+# compile in ~80 s on the 2-core CPU against ~120 s over cartpole_swingup); 1000 steps at 50 Hz.
+TASK = "pendulum_swingup"
 
 
 @pytest.fixture(scope="module")
-def cartpole():
-    task = envs.make("cartpole_swingup")
+def pendulum():
+    task = envs.make(TASK)
     return task, pixels.make(task, size=SIZE, frames=FRAMES)
 
 
-def test_the_pixel_env_is_the_task_repeated_and_rendered(cartpole):
-    task, env = cartpole
+def test_the_pixel_env_is_the_task_repeated_and_rendered(pendulum):
+    task, env = pendulum
     n = task.model.state_dim
     assert env.spec.obs_dim == SIZE * SIZE * 3 * FRAMES and env.spec.obs_dtype == "uint8"
     assert env.spec.image_shape == (SIZE, SIZE, 9) and env.model.state_dim == FRAMES * n
@@ -60,15 +63,15 @@ def test_the_pixel_env_is_the_task_repeated_and_rendered(cartpole):
     # the Model's contract: transition's observation is observe(x')
     x1, _, obs1, _ = jax.jit(env.model.transition)(state.physics, u)
     np.testing.assert_array_equal(obs1, jax.jit(env.model.observe)(x1))
-    # pushed for 20 steps, the cart has moved: the newest frame differs from the reset's
+    # pushed for 20 steps, the pole has moved: the newest frame differs from the reset's
     pushed = state
     for _ in range(20):
         pushed = step(pushed, jnp.ones(1))
     assert np.mean(np.asarray(pushed.obs) != np.asarray(state.obs)) > 0.01
 
 
-def test_pixel_replay_stores_uint8_frames_once(cartpole):
-    _, env = cartpole
+def test_pixel_replay_stores_uint8_frames_once(pendulum):
+    _, env = pendulum
     obs_dim = env.spec.obs_dim
     replay = make_replay(64, 2, obs_dim, 1, 8, env.spec.episode_length, obs_dtype=jnp.uint8)
     state = replay.init()
@@ -78,7 +81,7 @@ def test_pixel_replay_stores_uint8_frames_once(cartpole):
     assert per == pytest.approx(obs_dim + 4 * 3 + 4 + obs_dim / env.spec.episode_length)
     # 64×64, F = 3: 36 864 bytes of frames, 32 + 4 of the rest and 110 of the truncation side ring
     assert bytes_per_transition(9 * 64 * 64, 6, 334, obs_bytes=1) == pytest.approx(36_864 + 36 + 36_864 / 334)
-    cfg = Config(env="cartpole_swingup", pixels=True, pixel_size=SIZE, replay_capacity=10_000)
+    cfg = Config(env=TASK, pixels=True, pixel_size=SIZE, replay_capacity=10_000)
     assert memory.bytes_per_run(cfg, obs_dim, 1, 334) > 10_000 * obs_dim
 
 
@@ -100,7 +103,7 @@ def test_the_patch_convolution_equals_lax_conv_and_the_encoder_sizes():
 
 
 SMALL = [
-    "--env", "cartpole_swingup", "--num-envs", "2", "--no-progress",
+    "--env", TASK, "--num-envs", "2", "--no-progress",
     *("--set", "pixels=true"), *("--set", f"pixel_size={SIZE}"), *("--set", "episode_length=20"),
     *("--set", "batch_size=16"), *("--set", "warmup_steps=32"), *("--set", "replay_capacity=512"),
     *("--set", "actor_hidden=16,16"), *("--set", "critic_hidden=16,16"), *("--set", "eval_every=32"),
@@ -125,13 +128,13 @@ def test_a_pixel_run_resumes_bitwise_evaluates_and_makes_videos(tmp_path, capsys
     assert cli.main(["eval", str(part), "--episodes", "3", "--video"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[1])
     assert result["episodes"] == 3 and result["checkpoint_step"] == 128
-    # one episode: 20 pixel steps of 3 control steps at 100 Hz, written at 50 fps: 30 frames
+    # one episode: 20 pixel steps of 3 control steps at 50 Hz, written at 50 fps: 60 frames
     import imageio_ffmpeg
 
     reader = imageio_ffmpeg.read_frames(str(part / "video.mp4"))
     meta = next(reader)
     assert meta["size"] == (256, 256) and meta["fps"] == pytest.approx(50)
-    assert sum(1 for _ in reader) == 30
+    assert sum(1 for _ in reader) == 60
     assert cli.main(["export", str(part), "--out", str(tmp_path / "policy")]) == 0
     info = json.loads((tmp_path / "policy" / "policy.json").read_text())
     assert info["observation"]["dtype"] == "uint8" and info["observation"]["image_shape"] == [SIZE, SIZE, 9]
@@ -144,12 +147,12 @@ def test_a_pixel_run_resumes_bitwise_evaluates_and_makes_videos(tmp_path, capsys
     assert cli.main(["video", str(part), "--out", str(gif), "--episodes", "2", "--size", "32"]) == 0
     from PIL import Image
 
-    with Image.open(gif) as image:  # 60 frames of 20 ms (Pillow merges equal neighbours' durations)
+    with Image.open(gif) as image:  # 120 frames of 20 ms (Pillow merges equal neighbours' durations)
         durations = []
         for i in range(image.n_frames):
             image.seek(i)
             durations.append(image.info["duration"])
-        assert image.size == (32, 32) and sum(durations) == 60 * 20 and image.n_frames > 50
+        assert image.size == (32, 32) and sum(durations) == 120 * 20 and image.n_frames > 100
         assert len(np.unique(np.asarray(image.convert("RGB")).reshape(-1, 3), axis=0)) > 2  # not blank
 
 
@@ -167,3 +170,28 @@ def test_bad_pixel_settings_are_one_line_errors(tmp_path, capsys):
         driver.make_env(Config(env="brax/inverted_pendulum", pixels=True))
     assert cli.main(["video", str(tmp_path), "--out", str(tmp_path / "v.avi")]) == 2
     assert "must end in .mp4 or .gif" in capsys.readouterr().err
+
+
+def test_a_video_above_its_frame_rate_limit_drops_frames_evenly(tmp_path):
+    """A task's control rate above `video.MAX_FPS` (cartpole's 100 Hz): every k-th frame, k = ceil(rate
+    / MAX_FPS), at rate / k fps. 60 frames at 100 Hz: frames 0, 2, …, 58 at 50 fps."""
+    from PIL import Image
+
+    from ddpg_jax.host import video
+
+    assert video.MAX_FPS == 50
+    frames = np.zeros((60, 16, 16, 3), np.uint8)
+    frames[np.arange(60), np.arange(60) % 16] = 255  # frame i: row i mod 16 white
+    assert video.write(frames, tmp_path / "v.gif", dt=0.01) == (30, pytest.approx(50))
+    with Image.open(tmp_path / "v.gif") as image:
+        kept = []
+        for i in range(image.n_frames):
+            image.seek(i)
+            assert image.info["duration"] == 20
+            kept.append(int(np.argmax(np.asarray(image.convert("L")).max(1))))
+    assert kept == [i % 16 for i in range(0, 60, 2)]  # the even frames, in order
+    assert video.write(frames, tmp_path / "v.mp4", dt=0.01) == (30, pytest.approx(50))
+    import imageio_ffmpeg
+
+    reader = imageio_ffmpeg.read_frames(str(tmp_path / "v.mp4"))
+    assert next(reader)["fps"] == pytest.approx(50) and sum(1 for _ in reader) == 30

@@ -40,14 +40,33 @@ def test_planner_swings_pendulum_up_far_above_random(pendulum, batched):
     assert batched.max() > 200.0, batched
 
 
-def test_batched_episodes_equal_solo(pendulum, batched):
-    # Episode i of the batch starts from init(split(key, EPISODES)[i]); rerun it alone via a 1-batch.
-    keys = jax.random.split(jax.random.key(1), EPISODES)
-    settings = costs.settings_for("pendulum_swingup")
-    x0 = jax.vmap(pendulum.model.init)(keys)[1:2]
-    compiled = planner.compiled_episodes(pendulum, settings, STEPS, x0.shape, x0.dtype)
-    solo, _ = compiled(x0, planner.episode_keys(jax.random.key(1), EPISODES)[1][1:2])
-    np.testing.assert_allclose(float(solo[0]), batched[1], atol=2.0)
+def test_batched_episodes_equal_solo():
+    """Episode i of `plan_returns(env, B, key)` starts from `model.init(split(key, B)[i])` and samples
+    with `split(fold_in(key, 1), B)[i]`: each equals its run alone (a batch of one), bitwise on the
+    CPU. On the linear-quadratic task of the model-based tests, where the planner compiles in seconds
+    (the pendulum's takes a minute a batch size; MJX physics batched is bitwise its nested vmaps:
+    tests/test_envs.py), under iLQR MPC (the pendulum's kind) and under sampling MPC alone, where the
+    sampler's keys change the returns (on this task one iLQR iteration is exact: no sample beats it)."""
+    from test_imagination import linear_env
+
+    env = linear_env(12)
+    ilqr = costs.PlanSettings(horizon_seconds=5.0, iterations_per_step=1, initial_iterations=5)
+    sampling = costs.PlanSettings(
+        horizon_seconds=5.0, iterations_per_step=0, initial_iterations=0, sampling_iterations=1, samples=16
+    )
+    key = jax.random.key(1)
+    x0 = jax.vmap(env.model.init)(jax.random.split(key, EPISODES))
+    sample_keys = jax.random.split(jax.random.fold_in(key, 1), EPISODES)
+    for settings in (ilqr, sampling):
+        batched = planner.plan_returns(env, EPISODES, key, settings)
+        assert len(np.unique(batched)) == EPISODES  # four episodes, not one repeated
+        compiled = planner.compiled_episodes(env, settings, env.spec.episode_length, (1, 3), x0.dtype)
+        for i in range(EPISODES):
+            solo, _ = compiled(x0[i : i + 1], sample_keys[i : i + 1])
+            np.testing.assert_allclose(float(solo[0]), batched[i], rtol=1e-6)
+    # the sampler's keys matter: episode i sampled with episode i+1's key is another episode
+    wrong = [float(compiled(x0[i : i + 1], sample_keys[i + 1 : i + 2])[0][0]) for i in range(EPISODES - 1)]
+    assert np.max(np.abs(np.asarray(wrong) - batched[:-1])) > 0.05, wrong
 
 
 # ------------------------------------------------------------------------------------------------
