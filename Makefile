@@ -21,8 +21,12 @@ $(STAMP): pyproject.toml
 train: $(STAMP)
 	$(VENV)/bin/ddpg-jax train $(TRAIN_ARGS)
 
+# Two workers (pytest-xdist), each test file on one of them, so a module's fixtures are built once:
+# on 2 cores the suite takes two thirds of its one-process time, most of it XLA's single-threaded
+# compiles. TEST_WORKERS=0 runs it in one process.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	JAX_PLATFORMS=cpu $(PY) -m pytest -q tests
+	JAX_PLATFORMS=cpu $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check ddpg_jax envs tests experiments

@@ -144,15 +144,16 @@ def test_a_pixel_run_resumes_bitwise_evaluates_and_makes_videos(tmp_path, capsys
     assert cli.main(["report", str(part), "--no-plots"]) == 0
     assert "[video.mp4](video.mp4)" in (part / "report.md").read_text()
     gif = tmp_path / "policy.gif"
-    assert cli.main(["video", str(part), "--out", str(gif), "--episodes", "2", "--size", "32"]) == 0
+    # the episode of the MP4 again (its rollout program comes from XLA's cache), drawn at 32x32
+    assert cli.main(["video", str(part), "--out", str(gif), "--episodes", "1", "--size", "32"]) == 0
     from PIL import Image
 
-    with Image.open(gif) as image:  # 120 frames of 20 ms (Pillow merges equal neighbours' durations)
+    with Image.open(gif) as image:  # 60 frames of 20 ms (Pillow merges equal neighbours' durations)
         durations = []
         for i in range(image.n_frames):
             image.seek(i)
             durations.append(image.info["duration"])
-        assert image.size == (32, 32) and sum(durations) == 120 * 20 and image.n_frames > 100
+        assert image.size == (32, 32) and sum(durations) == 60 * 20 and image.n_frames > 50
         assert len(np.unique(np.asarray(image.convert("RGB")).reshape(-1, 3), axis=0)) > 2  # not blank
 
 

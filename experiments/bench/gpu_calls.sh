@@ -4,6 +4,7 @@
 # device image with the wheels carried (../shared/device/README.md), e.g.
 #   bash experiments/bench/gpu_calls.sh traced cartpole cheetah_noscore      # issue #19, ~600 s
 #   bash experiments/bench/gpu_calls.sh start autotune                         # issue #19, ~480 s
+#   bash experiments/bench/gpu_calls.sh imports start_cp recipe_cp2            # #19 and #20, ~300 s
 #   bash experiments/bench/gpu_calls.sh recipe_cp                              # issue #20, ~450 s
 #   bash experiments/bench/gpu_calls.sh pixels_cp                              # issue #22, ~560 s
 #   RECIPE=num_envs=1024,... bash experiments/bench/gpu_calls.sh peers_cp   # issue #20, ~590 s
@@ -51,6 +52,15 @@ for job in "$@"; do
     peers_cp) timeout 590 python3 -m experiments.bench.peers --figures brax_sac,ours_score --max-seconds 150 \
         --score-tasks CartpoleSwingup:800:0,CartpoleSwingup:800:1,CartpoleSwingup:800:2 --ours-set "$RECIPE" \
         --json $OUT/peers_cartpole.json 2>&1 | tail -12 ;;
+    imports) timeout 60 python3 - <<'PY'
+import time; t0 = time.perf_counter()
+import ddpg_jax.cli; t1 = time.perf_counter()
+import jax; jax.devices(); t2 = time.perf_counter()
+from ddpg_jax.host import checkpoint, driver, logger, program_cache, programs; t3 = time.perf_counter()
+jax.jit(lambda x: x + 1)(1.0).block_until_ready(); t4 = time.perf_counter()
+print(f"import cli {t1 - t0:.2f} s, backend {t2 - t1:.2f} s, driver modules {t3 - t2:.2f} s, first jit {t4 - t3:.2f} s")
+PY
+      ;;
     smoke) timeout 300 bash experiments/bench/smoke.sh 2>&1 | tail -40 ;;
   esac
 done
