@@ -22,7 +22,7 @@ train: $(STAMP)
 	$(VENV)/bin/ddpg-jax train $(TRAIN_ARGS)
 
 # Two workers (pytest-xdist), each test file on one of them, so a module's fixtures are built once:
-# on 2 cores the suite takes two thirds of its one-process time, most of it XLA's single-threaded
+# on 2 cores the suite takes about half its one-process time (24 vs 47 min), mostly XLA's single-threaded
 # compiles. TEST_WORKERS=0 runs it in one process.
 TEST_WORKERS ?= 2
 test: $(STAMP)
