@@ -42,7 +42,7 @@ def test_planner_swings_pendulum_up_far_above_random(pendulum, batched):
 
 def test_batched_episodes_equal_solo():
     """Episode i of `plan_returns(env, B, key)` starts from `model.init(split(key, B)[i])` and samples
-    with `split(fold_in(key, 1), B)[i]`: each equals its run alone (a batch of one), bitwise on the
+    with `split(fold_in(key, 1), B)[i]`: each equals its run alone (a batch of one), to 1e-6 on the
     CPU. On the linear-quadratic task of the model-based tests, where the planner compiles in seconds
     (the pendulum's takes a minute a batch size; MJX physics batched is bitwise its nested vmaps:
     tests/test_envs.py), under iLQR MPC (the pendulum's kind) and under sampling MPC alone, where the
@@ -60,7 +60,8 @@ def test_batched_episodes_equal_solo():
     for settings in (ilqr, sampling):
         batched = planner.plan_returns(env, EPISODES, key, settings)
         assert len(np.unique(batched)) == EPISODES  # four episodes, not one repeated
-        compiled = planner.compiled_episodes(env, settings, env.spec.episode_length, (1, 3), x0.dtype)
+        solo_shape = (1, *x0.shape[1:])
+        compiled = planner.compiled_episodes(env, settings, env.spec.episode_length, solo_shape, x0.dtype)
         for i in range(EPISODES):
             solo, _ = compiled(x0[i : i + 1], sample_keys[i : i + 1])
             np.testing.assert_allclose(float(solo[0]), batched[i], rtol=1e-6)

@@ -56,9 +56,8 @@ for job in "$@"; do
 import time; t0 = time.perf_counter()
 import ddpg_jax.cli; t1 = time.perf_counter()
 import jax; jax.devices(); t2 = time.perf_counter()
-from ddpg_jax.host import checkpoint, driver, logger, program_cache, programs; t3 = time.perf_counter()
-jax.jit(lambda x: x + 1)(1.0).block_until_ready(); t4 = time.perf_counter()
-print(f"import cli {t1 - t0:.2f} s, backend {t2 - t1:.2f} s, driver modules {t3 - t2:.2f} s, first jit {t4 - t3:.2f} s")
+jax.jit(lambda x: x + 1)(1.0).block_until_ready(); t3 = time.perf_counter()
+print(f"import cli {t1 - t0:.2f} s (the driver's modules with it), backend {t2 - t1:.2f} s, first jit {t3 - t2:.2f} s")
 PY
       ;;
     smoke) timeout 300 bash experiments/bench/smoke.sh 2>&1 | tail -40 ;;
