@@ -2,9 +2,10 @@
 
 Names: short ids (`SHORT_IDS`), "playground/<Name>" for every Playground DM Control task and
 "brax/<name>" for every Brax env but the broken ones. Listing names imports Playground and Brax but
-loads no model; `make` loads on first use and caches on (name, overrides, jax_enable_x64) — the
-last because MJX bakes the model's float width in when the model is loaded. `episode_length`
-only changes the spec: envs that differ in it share one `Model`.
+loads no model (`names(builtin)` takes a kept list of `builtin_names()` and imports neither);
+`make` loads on first use and caches on (name, overrides, jax_enable_x64) — the last because MJX
+bakes the model's float width in when the model is loaded. `episode_length` only changes the spec:
+envs that differ in it share one `Model`.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import dataclasses
 import difflib
 import functools
 import numbers
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import jax
@@ -41,13 +42,14 @@ _own: dict[str, Factory] = {}
 
 def register(name: str, factory: Factory) -> None:
     """Adds an own task: `make(name, **overrides)` will call `factory(**overrides)`."""
-    if name in _builtin_names() or name in _own:
+    if name in builtin_names() or name in _own:
         raise ValueError(f"task '{name}' is already registered")
     _own[name] = factory
 
 
 @functools.cache
-def _builtin_names() -> frozenset[str]:
+def builtin_names() -> frozenset[str]:
+    """The names of Playground's and Brax's tasks and the short ids (imports both, loads no model)."""
     from envs import brax as brax_envs
     from envs import playground
 
@@ -58,9 +60,10 @@ def _builtin_names() -> frozenset[str]:
     )
 
 
-def names() -> list[str]:
-    """Every task `make` accepts, sorted."""
-    return sorted(_builtin_names() | set(_own))
+def names(builtin: Iterable[str] | None = None) -> list[str]:
+    """Every task `make` accepts, sorted. `builtin` stands in for `builtin_names()` when the caller
+    kept a list of it, made by the same versions of Playground and Brax (`ddpg-jax envs` does)."""
+    return sorted(set(builtin_names() if builtin is None else builtin) | set(_own))
 
 
 def _factory(name: str) -> Factory:

@@ -165,6 +165,30 @@ def test_a_task_record_stands_in_for_the_task_until_it_is_used(tmp_path):
         task.make(cfg, cache, build, record=True).reset(jax.random.key(0))
 
 
+def test_the_listing_of_task_names_is_recorded_and_keyed_by_sources_and_versions(tmp_path, monkeypatch):
+    """`ddpg-jax envs`: the first listing imports the simulators' lists and records them; a later
+    one reads the record (Playground and Brax not asked); a changed version or source misses."""
+    cache, asked = program_cache.ProgramCache(tmp_path), []
+    real = envs.registry.builtin_names
+
+    def counted():
+        asked.append(1)
+        return real()
+
+    monkeypatch.setattr(envs.registry, "builtin_names", counted)
+    first = task.names(cache)
+    assert first == envs.names() and len(asked) == 2  # listed (and listed again for the check)
+    assert {"cartpole_swingup", "playground/CheetahRun", "brax/hopper"} <= set(first)
+    assert len(list(tmp_path.glob("*.names"))) == 1
+    asked.clear()
+    assert task.names(cache) == first and asked == []  # from the record
+    monkeypatch.setattr(task, "versions", lambda: {"playground": "0.0.0"})
+    assert task.names(cache) == first and asked == [1]  # another version: listed again
+    monkeypatch.setattr(task, "source_hash", lambda: "an edited source file")
+    assert task.names(cache) == first and asked == [1, 1]
+    assert len(list(tmp_path.glob("*.names"))) == 3
+
+
 def test_every_key_part_changes_the_key(monkeypatch):
     cfg, mb = Config(env="pendulum_swingup"), MBConfig()
     keys = jnp.stack([jax.random.key(0)] * 2)

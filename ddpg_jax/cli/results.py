@@ -14,7 +14,7 @@ import tyro
 import envs
 from ddpg_jax.cli.training import Repeated
 from ddpg_jax.config import ConfigError
-from ddpg_jax.host import evaluate, planner, policy, program_cache, report, score, video
+from ddpg_jax.host import evaluate, planner, policy, program_cache, report, score, task, video
 
 # Evaluating and scoring --------------------------------------------------------------------------
 
@@ -200,15 +200,16 @@ def cmd_cache(args: CacheArgs) -> int:
 
 @dataclasses.dataclass
 class Envs:
-    """List the registered tasks (names only, no model loaded); --load adds each task's
-    observation/action sizes, episode length and control dt."""
+    """List the registered tasks (names only, no model loaded; the list is kept in the program
+    cache, so a later listing imports no simulator); --load adds each task's observation/action
+    sizes, episode length and control dt."""
 
     load: bool = False
     """Load every task to print its sizes (slow: it builds each MJX model)."""
 
 
 def cmd_envs(args: Envs) -> int:
-    for name in envs.names():
+    for name in envs.names() if args.load else task.names(program_cache.ProgramCache()):
         if not args.load:
             alias = f"  (playground/{envs.SHORT_IDS[name]})" if name in envs.SHORT_IDS else ""
             print(f"{name}{alias}")

@@ -23,7 +23,8 @@ Tasks that are not from the registry (a user's own object) are not cached: nothi
 say what their code is.
 
 Beside the programs, a config's task is recorded (`<key>.task`: its origin and `EnvSpec`, see
-`host.task`), so that a warm start neither imports the simulator's task suite nor loads the model.
+`host.task`), so that a warm start neither imports the simulator's task suite nor loads the model,
+and the registry's list of task names (`<key>.names`), so that `ddpg-jax envs` imports neither.
 
 Safe by construction: an entry is `MAGIC`, the SHA-256 of its payload, then the payload (a pickle of
 the serialised `jax.export.Exported` and its input and output trees). One that fails the checksum or
@@ -162,12 +163,25 @@ class ProgramCache:
 
     def load_task(self, key: str) -> tuple[dict[str, Any], Any] | None:
         """(origin, EnvSpec) of the task recorded under `key` (`host.task`), or None."""
-        path = self.directory / f"{key}.task"
-        return self._read(path, "task", tuple) if self.enabled and path.is_file() else None
+        return self._load_record(key, "task", tuple)
 
     def store_task(self, key: str, origin: dict[str, Any], spec: Any) -> None:
+        self._store_record(key, "task", (origin, spec))
+
+    def load_names(self, key: str) -> list[str] | None:
+        """The registry's built-in task names recorded under `key` (`host.task.names`), or None."""
+        return self._load_record(key, "names", list)
+
+    def store_names(self, key: str, names: list[str]) -> None:
+        self._store_record(key, "names", list(names))
+
+    def _load_record(self, key: str, kind: str, parse) -> Any:
+        path = self.directory / f"{key}.{kind}"
+        return self._read(path, kind, parse) if self.enabled and path.is_file() else None
+
+    def _store_record(self, key: str, kind: str, value: Any) -> None:
         if self.enabled:
-            self._write(self.directory / f"{key}.task", (origin, spec))
+            self._write(self.directory / f"{key}.{kind}", value)
 
     def _read(self, path: Path, name: str, parse) -> Any:
         """`parse` of the payload stored at `path`; None when absent, or bad (one warning line)."""

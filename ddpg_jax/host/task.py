@@ -11,10 +11,16 @@ on first use of anything else (a trace calls `reset` or `step`; the model-based 
 
 Only tasks built by the driver's own `make_env` are recorded (a test or a user that substitutes
 another builder gets the built env every time), and only tasks with an origin (`envs.origin`).
+
+The registry's names are recorded the same way (`names`): listing them imports Playground and
+Brax (~2 s of `ddpg-jax envs` on a 2-core CPU), a record made by the same sources and versions
+does not.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import time
 from collections.abc import Callable
 from typing import Any
@@ -22,7 +28,7 @@ from typing import Any
 import envs
 from ddpg_jax.config import Config
 from ddpg_jax.host.logger import say
-from ddpg_jax.host.program_cache import ProgramCache, config_part, program_key
+from ddpg_jax.host.program_cache import ProgramCache, config_part, program_key, source_hash, versions
 
 
 def task_key(cfg: Config) -> str:
@@ -43,6 +49,19 @@ def make(cfg: Config, cache: ProgramCache, build: Callable[[Config], Any], *, re
     if cache.enabled and record and made is not None:
         cache.store_task(task_key(cfg), made, env.spec)
     return env
+
+
+def names(cache: ProgramCache) -> list[str]:
+    """`envs.names()`, its built-in part from `cache`'s record when one was made by the same source
+    files and package versions (Playground's and Brax's lists change only with those), else listed
+    (importing both) and recorded. Keyed without the device: listing starts no backend."""
+    part = {"record": "names", "sources": source_hash(), "versions": versions()}
+    key = hashlib.sha256(json.dumps(part, sort_keys=True).encode()).hexdigest()
+    builtin = cache.load_names(key)
+    if builtin is None:
+        builtin = sorted(envs.registry.builtin_names())
+        cache.store_names(key, builtin)
+    return envs.names(builtin)
 
 
 def origin(env: Any) -> dict[str, Any] | None:
