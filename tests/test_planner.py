@@ -70,6 +70,22 @@ def test_batched_episodes_equal_solo():
     assert np.max(np.abs(np.asarray(wrong) - batched[:-1])) > 0.05, wrong
 
 
+def test_every_task_setting_names_a_shape_and_sampler_and_the_hopper_shape_by_hand():
+    """The table's settings refer only to known shapes and samplers (a typo would surface only on
+    the GPU, minutes into an anchors run). The hopper's shape, by hand: −rootz + ½(1 − cos rooty),
+    0 standing at qpos = 0, 0.93 + ½(1 − cos 1.57) lying on the floor as it falls to."""
+    from ddpg_jax.control import sampling
+
+    for task, s in costs.SETTINGS.items():
+        assert s.shape in costs.SHAPES and s.sampling_method in sampling.METHODS, task
+        assert s.iterations_per_step + s.sampling_iterations > 0, task  # something plans each step
+    x = np.zeros(14, np.float32)
+    assert float(costs.SHAPES["hopper"](None, x)) == 0.0
+    x[1], x[2] = -0.93, -1.57
+    lying = 0.93 + 0.5 * (1.0 - np.cos(1.57))
+    np.testing.assert_allclose(float(costs.SHAPES["hopper"](None, x)), lying, rtol=1e-6)
+
+
 # ------------------------------------------------------------------------------------------------
 # Scores: arithmetic on fabricated files
 

@@ -79,12 +79,20 @@ def _cheetah_shape(model, x):
     return -x[9]
 
 
+def _hopper_shape(model, x):
+    # reward = 1[torso − foot height in (0.6, 2)] · small control: flat. x = [qpos, qvel, …] with
+    # qpos = [rootx, rootz, rooty, waist, hip, knee, ankle]; rootz = 0 stands the torso 0.98 above the
+    # foot, −0.93 lies on the floor. Shaped by −rootz and the torso's tilt 1 − cos(rooty).
+    return -x[1] + 0.5 * (1.0 - jnp.cos(x[2]))
+
+
 SHAPES: dict[str, Callable[[Any, jax.Array], jax.Array]] = {
     "none": lambda model, x: jnp.zeros((), x.dtype),
     "pendulum": _pendulum_shape,  # these two need ω²: bound in `task_problem`
     "cartpole": _cartpole_shape,
     "reacher": _reacher_shape,
     "cheetah": _cheetah_shape,
+    "hopper": _hopper_shape,
 }
 
 POLES = {"pendulum": (0, 1), "cartpole": (1, 3)}  # shapes with a swing energy: (angle, rate) in x
@@ -207,6 +215,44 @@ SETTINGS: dict[str, PlanSettings] = {
         sampling_method="cem",
         elites=8,
         noise_knots=4,
+    ),
+    # The first settings of the two contact-rich tasks, sampling alone (no iLQR is compiled: MJX
+    # walker and hopper steps take seconds per control step on a 2-core CPU, 3.3 s and 10.5 s here,
+    # so full episodes are played on a GPU; benchmarks/planner_sampling_cpu.md). walker_walk's
+    # reward — standing height and uprightness times forward speed, each with a margin — is smooth
+    # enough to rank samples by itself: the sampler's cost is −reward alone.
+    "walker_walk": PlanSettings(
+        horizon_seconds=0.4,
+        iterations_per_step=0,
+        initial_iterations=0,
+        reward_weight=0.0,
+        sampling_iterations=3,
+        samples=64,
+        sampling_std=0.5,
+        sampling_method="cem",
+        elites=8,
+        noise_knots=4,
+        sampling_reward_weight=1.0,
+        sampling_cost_weight=0.0,
+    ),
+    # hopper_stand's reward is an indicator of standing height: over 100 steps −reward alone ranked
+    # nothing (return 0.0). Shaped by the torso's height and tilt (`_hopper_shape`), reward added.
+    "hopper_stand": PlanSettings(
+        horizon_seconds=0.4,
+        iterations_per_step=0,
+        initial_iterations=0,
+        reward_weight=0.0,
+        shape="hopper",
+        shape_weight=1.0,
+        terminal_weight=5.0,
+        control_weight=0.01,
+        sampling_iterations=3,
+        samples=64,
+        sampling_std=0.5,
+        sampling_method="cem",
+        elites=8,
+        noise_knots=4,
+        sampling_reward_weight=1.0,
     ),
 }
 

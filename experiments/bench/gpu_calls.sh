@@ -47,7 +47,7 @@ for job in "$@"; do
     cartpole_min) timeout 200 python3 -m experiments.bench.compile_time --env cartpole_swingup --warm-runs 1 --json $OUT/compile_cartpole.json 2>&1 | tail -12 ;;
     pixels_cp) timeout 560 python3 -m experiments.bench.recipe --env cartpole_swingup --threshold 800 --seeds 2 --max-seconds 240 --after 1 \
         --candidate "pixels=pixels=true" --json $OUT/pixels_cartpole.json 2>&1 | tail -8 ;;
-    anchors) timeout 560 python3 -m experiments.bench.planner --tasks reacher_easy,cheetah_run --episodes 8 --anchors $OUT/anchors \
+    anchors) timeout 560 python3 -m experiments.bench.planner --tasks reacher_easy,walker_walk,hopper_stand --episodes 8 --anchors $OUT/anchors \
         --json $OUT/planner_sampling.json 2>&1 | tail -12 ;;
     peers_cp) timeout 590 python3 -m experiments.bench.peers --figures brax_sac,ours_score --max-seconds 150 \
         --score-tasks CartpoleSwingup:800:0,CartpoleSwingup:800:1,CartpoleSwingup:800:2 --ours-set "$RECIPE" \

@@ -44,7 +44,7 @@ from pathlib import Path
 
 from experiments.bench.common import Rows
 
-TASKS = "pendulum_swingup,cartpole_swingup,reacher_easy,cheetah_run"
+TASKS = "pendulum_swingup,cartpole_swingup,reacher_easy,cheetah_run,walker_walk,hopper_stand"
 _PURE = "iterations_per_step=0,initial_iterations=0"  # sampling MPC alone: no iLQR compiled
 COMPARE = (
     "reacher_easy:ilqr:sampling_iterations=0",
