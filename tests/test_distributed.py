@@ -97,8 +97,8 @@ def test_a_model_based_sweep_over_two_processes_equals_one(tmp_path):
     sets = [x for item in SWEEP_SETS for x in ("--set", item)]
     argv = ["sweep", "--env", "linear", "--algo", "naf", "--model-based", "--seeds", "3", "--no-progress"]
     probe = f"linear:{T_SWEEP}"
-    ok(finish([start([*argv, "--out", str(tmp_path / "one"), *sets], devices=4, probe=probe)]))
-    ok(finish(cluster([*argv, "--out", str(tmp_path / "two"), *sets], probe=probe)))
+    one = start([*argv, "--out", str(tmp_path / "one"), *sets], devices=4, probe=probe)
+    ok(finish([one, *cluster([*argv, "--out", str(tmp_path / "two"), *sets], probe=probe)]))  # at once
     for seed in range(3):
         run = f"runs/base/seed_{seed}"
         two = lines(tmp_path / "two" / run)

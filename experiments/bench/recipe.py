@@ -74,6 +74,8 @@ def run_candidate(env_name, algo, name, sets, seeds, threshold, max_steps, max_s
         evals.append(ret)
         walls.append(time.perf_counter() - t)
         at.append(steps)
+        returns = np.round(ret, 1).tolist()
+        print(f"  {name}: {steps} env steps, {walls[-1]:.1f} s, returns {returns}", flush=True)
         for s in range(seeds):
             if first[s] is None and ret[s] >= threshold:
                 first[s] = len(evals) - 1
