@@ -23,7 +23,7 @@ sys.path.insert(0, str(ROOT))  # `experiments` is a top-level package of the rep
 from probes import Probe  # noqa: E402
 
 import ddpg_jax.host.driver  # noqa: E402
-from experiments.bench import compile_time, kernel, memory, peers  # noqa: E402
+from experiments.bench import compile_time, kernel, memory, peers, recipe  # noqa: E402
 from experiments.bench import run as bench_run  # noqa: E402
 
 TESTS = Path(__file__).parent
@@ -110,6 +110,22 @@ def test_peers_tiny_our_td3_row_and_rejax_skip(tmp_path, probe_env, monkeypatch)
         assert "cannot import" in meta["skipped"][0]["reason"]
     else:
         positive(by["rejax_td3"], "steps_per_s", "updates_per_s", "compile_s")
+
+
+def test_recipe_tiny_rows_per_candidate_and_seed(tmp_path, probe_env, capsys):
+    """The recipe search (issue #20's GPU call) on the probe: a row per candidate, each seed's time
+    and env steps to the score where it was reached, every evaluation printed as it came. The
+    "constant" probe's episode is one step of reward 1, whatever the policy: threshold 0.5 is met."""
+    out = tmp_path / "recipe.json"
+    argv = ["--tiny", "--threshold", "0.5", "--after", "1", "--json", str(out)]
+    assert recipe.main([*argv, "--candidate", "base=", "--candidate", "n3=n_step=3"]) == 0
+    _, rows = rows_of(out)
+    assert [r["candidate"] for r in rows] == ["base", "n3"] and rows[1]["sets"][-1] == "n_step=3"
+    for r in rows:
+        assert r["reached"] == "2/2" and len(r["per_seed"]) == 2
+        positive(r, "compile_s", "median_train_s_to_score", "median_env_steps_to_score", "env_steps_per_s")
+        assert all(p["later_median_over_threshold"] is not None for p in r["per_seed"])  # --after 1
+    assert capsys.readouterr().out.count("  n3: ") >= 2  # the first at the score and one after
 
 
 FAKE_TRAIN = """
