@@ -177,8 +177,9 @@ SETTINGS: dict[str, PlanSettings] = {
     # reward = 1[finger within target radius]: flat → shaped by the finger-to-target distance alone.
     # iLQR on it alone stalls in some episodes (arm folded the wrong way round the target: 196–980 over
     # 8 episodes); one MPPI iteration of 64 per step first, on the same cost, gets those out (what was
-    # tried: benchmarks/planner_sampling_cpu.md; before it RESULTS.md, "Planner costs"). The reward in
-    # the sampler's cost changed nothing measured, so it stays out.
+    # tried: benchmarks/planner_sampling_cpu.md; before it RESULTS.md, "Planner costs"): 980.0 over 4
+    # full episodes (the anchor). The reward in the sampler's cost changed nothing measured, so it
+    # stays out.
     "reacher_easy": PlanSettings(
         horizon_seconds=0.4,
         iterations_per_step=1,
