@@ -113,18 +113,17 @@ def test_peers_tiny_our_td3_row_and_rejax_skip(tmp_path, probe_env, monkeypatch)
 
 
 def test_recipe_tiny_rows_per_candidate_and_seed(tmp_path, probe_env, capsys):
-    """The recipe search (issue #20's GPU call) on the probe: a row per candidate, each seed's time
+    """The recipe search (issue #20's GPU call) on the probe: the candidate's row, each seed's time
     and env steps to the score where it was reached, every evaluation printed as it came. The
     "constant" probe's episode is one step of reward 1, whatever the policy: threshold 0.5 is met."""
     out = tmp_path / "recipe.json"
     argv = ["--tiny", "--threshold", "0.5", "--after", "1", "--json", str(out)]
-    assert recipe.main([*argv, "--candidate", "base=", "--candidate", "n3=n_step=3"]) == 0
-    _, rows = rows_of(out)
-    assert [r["candidate"] for r in rows] == ["base", "n3"] and rows[1]["sets"][-1] == "n_step=3"
-    for r in rows:
-        assert r["reached"] == "2/2" and len(r["per_seed"]) == 2
-        positive(r, "compile_s", "median_train_s_to_score", "median_env_steps_to_score", "env_steps_per_s")
-        assert all(p["later_median_over_threshold"] is not None for p in r["per_seed"])  # --after 1
+    assert recipe.main([*argv, "--candidate", "n3=n_step=3"]) == 0  # one candidate: a compile each
+    _, (r,) = rows_of(out)
+    assert r["candidate"] == "n3" and r["sets"][-1] == "n_step=3"  # after the tiny sizes
+    assert r["reached"] == "2/2" and len(r["per_seed"]) == 2
+    positive(r, "compile_s", "median_train_s_to_score", "median_env_steps_to_score", "env_steps_per_s")
+    assert all(p["later_median_over_threshold"] is not None for p in r["per_seed"])  # --after 1
     assert capsys.readouterr().out.count("  n3: ") >= 2  # the first at the score and one after
 
 
