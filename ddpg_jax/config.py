@@ -183,6 +183,10 @@ class HParams(NamedTuple):
     policy rather than the iLQG controller (Gu et al. 2016, Alg. 2); unused otherwise."""
     mb_nn_lr: ArrayLike = 1e-3
     """Model-based NAF with `MBConfig.model="nn"`: Adam step size of the learned dynamics model."""
+    actor_preact_l2: ArrayLike = 0.0
+    """DDPG/TD3: λ of the actor's penalty λ·mean_B ‖z‖² on its pre-activation z, μ = tanh(z). A
+    saturated actor (|z| ≫ 1) gets no gradient from the critic through tanh; the penalty pulls it
+    back (0: the papers' actor loss)."""
 
     def as_arrays(self) -> HParams:
         return HParams(*(jnp.asarray(v, jnp.float32) for v in self))
@@ -348,3 +352,4 @@ def validate(cfg: Config, hp: HParams) -> None:
     bad("target_noise_clip", values["target_noise_clip"] >= 0, "[0, inf)")
     bad("mb_policy_prob", (values["mb_policy_prob"] >= 0) & (values["mb_policy_prob"] <= 1), "[0, 1]")
     bad("mb_nn_lr", values["mb_nn_lr"] > 0, "(0, inf)")
+    bad("actor_preact_l2", values["actor_preact_l2"] >= 0, "[0, inf)")

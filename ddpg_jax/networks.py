@@ -171,13 +171,15 @@ class Actor(nn.Module):
     image_shape: tuple[int, ...] = ()
 
     @nn.compact
-    def __call__(self, obs: jax.Array, train: bool = False) -> jax.Array:
+    def __call__(self, obs: jax.Array, train: bool = False, squash: bool = True) -> jax.Array:
+        """μ(s); with `squash=False` the pre-activation z of μ = tanh(z) (the actor's penalty)."""
         if self.obs_norm:
             size = (obs.shape[-1],)
             mean = self.variable("obs_norm", "mean", jnp.zeros, size).value
             var = self.variable("obs_norm", "var", jnp.ones, size).value
             obs = normalizer.normalize(normalizer.RunningStats(mean, var, jnp.ones(())), obs)
-        return jnp.tanh(mlp(encode(self, obs), self.act_dim, self.hidden, self.norm, train, self.bf16))
+        z = mlp(encode(self, obs), self.act_dim, self.hidden, self.norm, train, self.bf16)
+        return jnp.tanh(z) if squash else z
 
 
 class Critic(nn.Module):
@@ -215,10 +217,10 @@ class Critic(nn.Module):
         return out if self.atoms else out[..., 0]
 
 
-def apply_train(module: nn.Module, variables: dict, *args: jax.Array) -> tuple[Any, dict]:
+def apply_train(module: nn.Module, variables: dict, *args: jax.Array, **kwargs: Any) -> tuple[Any, dict]:
     """`module` in training mode (`train=True`): returns (output, variables with the batch-norm
     statistics it updated; the same variables when it has none)."""
     if "batch_stats" not in variables:
-        return module.apply(variables, *args, train=True), variables
-    out, updates = module.apply(variables, *args, train=True, mutable=["batch_stats"])
+        return module.apply(variables, *args, train=True, **kwargs), variables
+    out, updates = module.apply(variables, *args, train=True, mutable=["batch_stats"], **kwargs)
     return out, {**variables, "batch_stats": updates["batch_stats"]}

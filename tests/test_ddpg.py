@@ -115,6 +115,31 @@ def test_critic_step_is_one_adam_step_on_the_td_loss():
         np.testing.assert_allclose(s[mask], -1e-2 * np.sign(g[mask]), rtol=1e-3)
 
 
+def test_actor_preactivation_penalty_is_lambda_mean_squared_z():
+    # J = −mean_B Q(s, tanh z) + λ·mean_B z² and ∂J/∂b_out − ∂J(λ=0)/∂b_out = 2λ·mean_B z, z the
+    # pre-tanh output (act_dim 1). A saturated actor (b_out + 20) gets nothing from the critic
+    # through tanh, only the penalty's pull back.
+    _, hp, state = tiny()
+    b = batch()
+    params = state.actor["params"]
+    saturated = {**params, "out": {**params["out"], "bias": params["out"]["bias"] + 20.0}}
+    critic = to_np(jax.tree.map(lambda x: x[0], state.critic["params"]))
+    lam = 3.0
+
+    def loss(p, lam):
+        return ddpg.actor_loss(p, state, state.critic, b, hp._replace(actor_preact_l2=lam))[0]
+
+    for p in (params, saturated):
+        p_np, obs = to_np(p), to_np(b.obs)
+        z = np.maximum(obs @ p_np["dense_0"]["kernel"] + p_np["dense_0"]["bias"], 0) @ p_np["out"]["kernel"]
+        z = z + p_np["out"]["bias"]
+        want = -np.mean(np_critic(critic, obs, np.tanh(z))) + lam * np.mean(z[:, 0] ** 2)
+        np.testing.assert_allclose(float(loss(p, lam)), want, rtol=1e-5)
+        g0, g = (float(jax.grad(loss)(p, x)["out"]["bias"][0]) for x in (0.0, lam))
+        np.testing.assert_allclose(g - g0, 2 * lam * np.mean(z), rtol=1e-4)
+    assert abs(g0) < 1e-9 and g > 2 * lam * 19
+
+
 def test_batch_norm_train_vs_eval_mode():
     cfg, hp, state = tiny(norm="batch")
     actor = state.static.actor

@@ -230,16 +230,20 @@ def critic_loss(critic_params: Any, state: AgentState, batch: Transition, y: jax
     return loss, (jnp.sum(td), q, new_vars)
 
 
-def actor_loss(actor_params: Any, state: AgentState, critic: Variables, batch: Transition):
-    """J = −mean_B Q_1(s, μ(s)); its gradient is the deterministic policy gradient (DDPG eq. 6).
-    A distributional critic's Q is its mean."""
+def actor_loss(actor_params: Any, state: AgentState, critic: Variables, batch: Transition, hp: HParams):
+    """J = −mean_B Q_1(s, μ(s)) + λ·mean_B ‖z‖², μ(s) = tanh(z(s)); the first term's gradient is the
+    deterministic policy gradient (DDPG eq. 6), the second (λ = `hp.actor_preact_l2`, 0 in the
+    papers) keeps z where tanh passes that gradient on. A distributional critic's Q is its mean."""
     static = state.static
-    action, new_actor = apply_train(static.actor, {**state.actor, "params": actor_params}, batch.obs)
+    variables = {**state.actor, "params": actor_params}
+    z, new_actor = apply_train(static.actor, variables, batch.obs, squash=False)
+    action = jnp.tanh(z)
     first = jax.tree.map(lambda x: x[0], critic)
     # The critic runs in training mode here so its state-path batch norm sees the same statistics as
     # in its own update; its running averages are not touched by the actor step.
     out, _ = apply_train(static.critic, first, batch.obs, action)
-    return -jnp.mean(static.q(out)), new_actor
+    penalty = hp.actor_preact_l2 * jnp.mean(jnp.sum(jnp.square(z), axis=-1))
+    return -jnp.mean(static.q(out)) + penalty, new_actor
 
 
 def update(state: AgentState, batch: Transition, hp: HParams) -> tuple[AgentState, Metrics]:
@@ -252,7 +256,8 @@ def update(state: AgentState, batch: Transition, hp: HParams) -> tuple[AgentStat
     Args:
       state: `AgentState`.
       batch: `Transition` with leading axis [B].
-      hp: traced `HParams` (uses actor_lr, critic_lr, critic_weight_decay, gamma, tau, target_noise*).
+      hp: traced `HParams` (uses actor_lr, critic_lr, critic_weight_decay, gamma, tau, target_noise*,
+        actor_preact_l2).
     Returns:
       (new state, metrics: losses/critic_loss (per critic; for a C51 critic the cross-entropy to the
       target, which includes the target's entropy and so stays above 0), losses/actor_loss,
@@ -273,7 +278,7 @@ def update(state: AgentState, batch: Transition, hp: HParams) -> tuple[AgentStat
 
     def actor_step(state: AgentState) -> tuple[AgentState, jax.Array]:
         (a_loss, new_actor), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-            state.actor["params"], state, state.critic, batch
+            state.actor["params"], state, state.critic, batch, hp
         )
         actor_opt = optim.with_lr(state.actor_opt, hp.actor_lr)
         a_updates, actor_opt = opt.update(a_grads, actor_opt, state.actor["params"])
