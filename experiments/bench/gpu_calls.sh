@@ -7,6 +7,7 @@
 #   bash experiments/bench/gpu_calls.sh imports start_cp recipe_cp2            # #19 and #20, ~300 s
 #   bash experiments/bench/gpu_calls.sh start_cp recipe_cp3                    # #19 and #20, ~370 s
 #   bash experiments/bench/gpu_calls.sh recipe_cp                              # issue #20, ~450 s
+#   PREACT=1e-2 bash experiments/bench/gpu_calls.sh recipe_cp5                 # issue #20, ~260 s
 #   bash experiments/bench/gpu_calls.sh pixels_cp                              # issue #22, ~560 s
 #   RECIPE=num_envs=1024,... bash experiments/bench/gpu_calls.sh peers_cp   # issue #20, ~590 s
 #   bash experiments/bench/gpu_calls.sh anchors                                # issue #23, ~560 s
@@ -49,6 +50,11 @@ for job in "$@"; do
         --candidate "big=num_envs=1024,updates_per_step=4,batch_size=4096,eval_every=300000,n_step=3,noise_sigma_min=0.05,noise_sigma_max=0.4" \
         --candidate "big8=num_envs=1024,updates_per_step=8,batch_size=4096,eval_every=200000,n_step=3,noise_sigma_min=0.05,noise_sigma_max=0.4" \
         --json $OUT/recipe_cartpole.json 2>&1 | tee $OUT/recipe_cp3.log | grep -v "^  " | tail -8 ;;
+    recipe_cp5) timeout 260 python3 -m experiments.bench.recipe --env cartpole_swingup --threshold 800 --max-seconds 20 --after 2 \
+        --candidate "fast=" \
+        --candidate "fast_n3p=n_step=3,noise_sigma_min=0.05,noise_sigma_max=0.4,actor_preact_l2=${PREACT:-1e-2}" \
+        --candidate "big_n3p=num_envs=1024,updates_per_step=4,batch_size=4096,eval_every=300000,n_step=3,noise_sigma_min=0.05,noise_sigma_max=0.4,actor_preact_l2=${PREACT:-1e-2}" \
+        --json $OUT/recipe_cartpole.json 2>&1 | tee $OUT/recipe_cp5.log | grep -v "^  " | tail -8 ;;
     start_short) timeout 130 python3 -m experiments.bench.compile_time --env cartpole_swingup --warm-runs 2 --breakdown --json $OUT/start_cartpole.json 2>&1 | tail -12
         timeout 170 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 1 --json $OUT/start_cheetah.json 2>&1 | tail -8 ;;
     autotune) XLA_FLAGS=--xla_gpu_autotune_level=0 timeout 120 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 0 --json $OUT/start_cheetah_autotune0.json 2>&1 | tail -6 ;;
