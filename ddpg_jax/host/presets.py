@@ -40,12 +40,22 @@ def paper(env: str, algo: str = "ddpg") -> tuple[Config, HParams]:
 
 
 def fast(env: str, algo: str = "ddpg") -> tuple[Config, HParams]:
-    """Tuned for wall-clock on one GPU: many envs, layer norm, Gaussian noise, UTD 1/8.
+    """Tuned for wall-clock on one GPU: many envs, layer norm, Gaussian noise, UTD 1/8; for DDPG and
+    TD3 also 3-step returns, per-env exploration scales σ_e ~ U[0.05, 0.4] and the actor's
+    pre-activation penalty λ = 1e-2.
 
-    Chosen by measurement on an H100 (benchmarks/RESULTS.md): on cartpole_swingup the update kernel
-    runs at ~5 K updates/s whatever the env count, so env steps/s grow with num_envs at a fixed
-    update-to-data ratio; 128 envs × 16 updates per step reached return 800 after 245 K env steps,
-    13 s of training. The same preset is the default CPU job (`make train`).
+    Chosen by measurement (benchmarks/RESULTS.md, "The recipe search on the GPU"): on an H200,
+    cartpole_swingup, 3 seeds vmapped, these reached return 800 in 3 of 3 seeds after a median
+    124 928 env steps and 6.2 s of training, every seed stable after (median of the later
+    evaluations ≥ 1.0 × 800), where the same preset without the three (the `fast` of sessions 1–16)
+    reached it in 2 of 3 after 364 544 steps and 18.1 s, one seed falling back to 0.86 × 800; and
+    1 024 envs × batch 4 096 with the three reached it in 1 of 3 within 2.1 M steps. On this
+    repository's CPU, 5 seeds × 300 K steps: 5 of 5 seeds above 700 from 185 K steps on, where the
+    old preset brought 1 of 5 to 800 (falling back to 0.3 × 800 after) and, with n-step returns and
+    per-env σ but no penalty, one seed sat at 40, its actor saturated at μ ≡ −1. The update kernel runs at
+    ~5 K updates/s at batch 256 whatever the env count, so env steps/s grow with num_envs at a
+    fixed update-to-data ratio. The same preset is the default CPU job (`make train`). NAF keeps
+    the one-step, one-σ settings (its recipe is not re-measured).
     """
     cfg = Config(
         env=env,
@@ -72,6 +82,11 @@ def fast(env: str, algo: str = "ddpg") -> tuple[Config, HParams]:
     # Learning rates 1e-3 and tau 0.01: on the CPU default job (150 K steps, seed 0) these reached
     # 689 where 3e-4 / 0.005 (the setting of the GPU rows in RESULTS.md) peaked at 237.
     hp = HParams(actor_lr=1e-3, critic_lr=1e-3, critic_weight_decay=0.0, tau=1e-2, noise_sigma=0.2)
+    if algo in ("ddpg", "td3"):
+        # A seed whose actor saturates (|z| ≫ 1 under tanh) gets no policy gradient and stays there:
+        # three of five on cartpole without the penalty; n-step returns hold what the others learn.
+        cfg = dataclasses.replace(cfg, n_step=3, noise_sigma_min=0.05, noise_sigma_max=0.4)
+        hp = hp._replace(actor_preact_l2=1e-2)
     return cfg, hp
 
 
