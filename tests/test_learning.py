@@ -1,7 +1,9 @@
 """Learning thresholds on a real MJX task within a few CPU minutes.
 
 cartpole_balance with 250-step episodes (max return 250). Measured on the 2-core CPU with this
-config and seed: eval returns 161 → 245 over 30 K env steps; a uniformly random policy scores
+config and seed, the `fast` preset of session 17 (3-step returns, per-env σ, the actor's penalty):
+eval returns 140.8, 219.0, 230.1, 241.8, 245.1, 249.2, 249.7 over 30 K env steps (the preset
+before them: 161 → 245); a uniformly random policy scores
 about 160 and the untrained actor about 160–175. The threshold 225 leaves margin for float
 differences between jax versions while failing when learning is broken: with the actor's gradient
 sign flipped (tried once, not committed) the final return fell to 44.

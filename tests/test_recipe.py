@@ -259,11 +259,13 @@ def test_obs_norm_wraps_every_agent_of_the_registry():
 
 def test_the_recipes_pieces_together_learn_cartpole_balance():
     """cartpole_balance with 250-step episodes (max return 250), the config of test_learning.py with
-    3-step returns, a C51 critic (51 atoms on [0, 100]: returns ≤ 250 at γ 0.99) and per-env scales
-    σ_e ~ U[0.05, 0.5]. Measured on the 2-core CPU (jax 0.10.2, seed 0): evaluations 141.7, 193.9,
-    166.0, 239.9, 249.4, 249.2, 249.6 (the plain config of test_learning.py: 188.6 → 226.1; a random
-    policy scores about 160). Observation normalisation is left out: on this task, with its warm-up
-    of 2 000 random steps, it learned worse (176.5 → 172.8); it is checked on the probes above."""
+    3-step returns, a C51 critic (51 atoms on [0, 100]: returns ≤ 250 at γ 0.99), per-env scales
+    σ_e ~ U[0.05, 0.5] and the `fast` preset's actor penalty 1e-2. Measured on the 2-core CPU (jax
+    0.10.2, seed 0): evaluations 162.9, 217.4, 208.6, 239.2, 243.5, 248.8, 248.2 (without the
+    penalty, session 14: 141.7 → 249.6; the one-step, one-σ config of test_learning.py then: 188.6 →
+    226.1; a random policy scores about 160). Observation normalisation is left out: on this task,
+    with its warm-up of 2 000 random steps, it learned worse (176.5 → 172.8); it is checked on the
+    probes above."""
     cfg, hp = make_preset("fast", "cartpole_balance", "ddpg")
     sets = learning.SMALL + [
         "n_step=3",

@@ -7,7 +7,9 @@
 #   bash experiments/bench/gpu_calls.sh imports start_cp recipe_cp2            # #19 and #20, ~300 s
 #   bash experiments/bench/gpu_calls.sh start_cp recipe_cp3                    # #19 and #20, ~370 s
 #   bash experiments/bench/gpu_calls.sh recipe_cp                              # issue #20, ~450 s
-#   PREACT=1e-2 bash experiments/bench/gpu_calls.sh recipe_cp5                 # issue #20, ~260 s
+#   PREACT=1e-2 bash experiments/bench/gpu_calls.sh recipe_cp5                 # issue #20, ~260 s (ran, session 17)
+#   bash experiments/bench/gpu_calls.sh recipe_ch                              # #20: cheetah, new fast vs old, ~500 s
+#   SEED=0 bash experiments/bench/gpu_calls.sh peers_ch                        # #20: cheetah vs Brax SAC, ~550 s
 #   bash experiments/bench/gpu_calls.sh pixels_cp                              # issue #22, ~560 s
 #   RECIPE=num_envs=1024,... bash experiments/bench/gpu_calls.sh peers_cp   # issue #20, ~590 s
 #   bash experiments/bench/gpu_calls.sh anchors                                # issue #23, ~560 s
@@ -55,6 +57,12 @@ for job in "$@"; do
         --candidate "fast_n3p=n_step=3,noise_sigma_min=0.05,noise_sigma_max=0.4,actor_preact_l2=${PREACT:-1e-2}" \
         --candidate "big_n3p=num_envs=1024,updates_per_step=4,batch_size=4096,eval_every=300000,n_step=3,noise_sigma_min=0.05,noise_sigma_max=0.4,actor_preact_l2=${PREACT:-1e-2}" \
         --json $OUT/recipe_cartpole.json 2>&1 | tee $OUT/recipe_cp5.log | grep -v "^  " | tail -8 ;;
+    recipe_ch) timeout 560 python3 -m experiments.bench.recipe --env cheetah_run --threshold 600 --max-seconds 110 --after 2 \
+        --candidate "fast=" \
+        --candidate "fast_old=n_step=1,noise_sigma_max=0,noise_sigma_min=0,actor_preact_l2=0" \
+        --json $OUT/recipe_cheetah.json 2>&1 | tee $OUT/recipe_ch.log | grep -v "^  " | tail -8 ;;
+    peers_ch) timeout 590 python3 -m experiments.bench.peers --figures brax_sac,ours_score --max-seconds 240 \
+        --score-tasks CheetahRun:600:${SEED:-0} --json $OUT/peers_cheetah_s${SEED:-0}.json 2>&1 | tail -12 ;;
     start_short) timeout 130 python3 -m experiments.bench.compile_time --env cartpole_swingup --warm-runs 2 --breakdown --json $OUT/start_cartpole.json 2>&1 | tail -12
         timeout 170 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 1 --json $OUT/start_cheetah.json 2>&1 | tail -8 ;;
     autotune) XLA_FLAGS=--xla_gpu_autotune_level=0 timeout 120 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 0 --json $OUT/start_cheetah_autotune0.json 2>&1 | tail -6 ;;
