@@ -170,6 +170,26 @@ def test_find_and_group(tmp_path):
     assert rundir.find_runs(paths[0]) == [paths[0]]
 
 
+def test_a_key_newer_than_a_run_reads_as_its_default(tmp_path):
+    # A run recorded before HParams.actor_preact_l2 (and Config.n_step) existed ran at their
+    # defaults, 0 and 1: it groups with a run that records them, apart from one that changed them.
+    for name, extra in (
+        ("old", {}),
+        ("zero", {"actor_preact_l2": 0.0, "n_step": 1}),
+        ("on", {"actor_preact_l2": 0.01}),
+    ):
+        make_run(tmp_path / name, seed=len(extra))
+        record = json.loads((tmp_path / name / "config.json").read_text())
+        for k, v in extra.items():
+            record["hparams" if k == "actor_preact_l2" else "config"][k] = v
+        (tmp_path / name / "config.json").write_text(json.dumps(record))
+    groups = rp.group_runs([rp.load_run(p) for p in rundir.find_runs(tmp_path)])
+    assert [(g.label, sorted(r.seed for r in g.runs)) for g in groups] == [
+        ("ddpg/fast actor_preact_l2=0", [0, 2]),
+        ("ddpg/fast actor_preact_l2=0.01", [1]),
+    ]
+
+
 def test_report_table_and_plots(tmp_path, capsys):
     make_sweep(tmp_path)
     args = cli.ReportArgs(dir=str(tmp_path), n_boot=500)

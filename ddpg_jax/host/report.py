@@ -37,11 +37,19 @@ from typing import Any
 
 import numpy as np
 
+from ddpg_jax.config import Config, HParams
 from ddpg_jax.host import rundir
 from ddpg_jax.host.plots import plot_curves
 from ddpg_jax.host.statistics import stratified_bootstrap
 from ddpg_jax.host.thresholds import markdown as threshold_markdown
 from ddpg_jax.host.thresholds import summary as threshold_summary
+
+# Fill the keys a run's config.json predates (they ran at these defaults); its names stay its own.
+CONFIG_DEFAULTS = {
+    f.name: f.default
+    for f in dataclasses.fields(Config)
+    if f.default is not dataclasses.MISSING and f.name not in ("env", "algo", "preset")
+}
 
 # Config fields that only concern bookkeeping: runs that differ in them are still the same config.
 IGNORED_KEYS = frozenset({"checkpoint_every", "keep_checkpoints"})
@@ -95,7 +103,9 @@ def load_run(path: str | Path) -> Run:
     """Read one run directory; raises ValueError when it has no finite evaluation return."""
     path = Path(path)
     data = rundir.read_config_record(path)
-    cfg, hp = dict(data.get("config", {})), dict(data.get("hparams", {}))
+    # A key recorded later than the run ran at its default: every option was added switched off.
+    cfg = {**CONFIG_DEFAULTS, **data.get("config", {})}
+    hp = {**HParams()._asdict(), **data.get("hparams", {})}
     summary = rundir.read_summary(path) or {}
     steps, returns = rundir.read_curve(path)
     wall_steps, wall = rundir.read_curve(path, "charts/wall_seconds")
