@@ -232,8 +232,9 @@ def critic_loss(critic_params: Any, state: AgentState, batch: Transition, y: jax
 
 def actor_loss(actor_params: Any, state: AgentState, critic: Variables, batch: Transition, hp: HParams):
     """J = −mean_B Q_1(s, μ(s)) + λ·mean_B ‖z‖², μ(s) = tanh(z(s)); the first term's gradient is the
-    deterministic policy gradient (DDPG eq. 6), the second (λ = `hp.actor_preact_l2`, 0 in the
-    papers) keeps z where tanh passes that gradient on. A distributional critic's Q is its mean."""
+    deterministic policy gradient (DDPG eq. 6), the second (λ = `hp.actor_preact_l2`; not in the
+    papers, where λ = 0; measured in benchmarks/RESULTS.md, "The recipe search on the GPU") keeps z
+    where tanh passes that gradient on. A distributional critic's Q is its mean."""
     static = state.static
     variables = {**state.actor, "params": actor_params}
     z, new_actor = apply_train(static.actor, variables, batch.obs, squash=False)

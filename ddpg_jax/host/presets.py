@@ -84,7 +84,8 @@ def fast(env: str, algo: str = "ddpg") -> tuple[Config, HParams]:
     hp = HParams(actor_lr=1e-3, critic_lr=1e-3, critic_weight_decay=0.0, tau=1e-2, noise_sigma=0.2)
     if algo in ("ddpg", "td3"):
         # A seed whose actor saturates (|z| ≫ 1 under tanh) gets no policy gradient and stays there:
-        # three of five on cartpole without the penalty; n-step returns hold what the others learn.
+        # one of five on cartpole with n-step returns and per-env σ but no penalty; n-step returns
+        # hold what the seeds learn, the σ range finds the swing-up in more of them.
         cfg = dataclasses.replace(cfg, n_step=3, noise_sigma_min=0.05, noise_sigma_max=0.4)
         hp = hp._replace(actor_preact_l2=1e-2)
     return cfg, hp
