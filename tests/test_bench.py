@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
 import sys
 from pathlib import Path
 
@@ -110,6 +111,53 @@ def test_peers_tiny_our_td3_row_and_rejax_skip(tmp_path, probe_env, monkeypatch)
         assert "cannot import" in meta["skipped"][0]["reason"]
     else:
         positive(by["rejax_td3"], "steps_per_s", "updates_per_s", "compile_s")
+
+
+def test_peers_isolate_runs_each_side_and_seed_in_fresh_processes(tmp_path, monkeypatch):
+    """--isolate both: per (task, seed, side) a cold process over a new cache directory, then a
+    warm one over the same directory; the parent's own flags do not reach the children."""
+    calls = []
+
+    def fake_run(cmd, env, **_):
+        figure = cmd[-6]  # the child's own flags come last: --figures F --score-tasks ITEM ...
+        calls.append((cmd, env["DDPG_JAX_CACHE"]))
+        if figure == "brax_sac" and cmd[-4] == "CartpoleSwingup:800:1":
+            return subprocess.CompletedProcess(cmd, 1, "", "Traceback\nRuntimeError: boom")
+        json_path = Path(cmd[cmd.index("--json") + 1])
+        json_path.write_text(json.dumps({"meta": {}, "rows": [{"figure": figure, "n": len(calls)}]}))
+        return subprocess.CompletedProcess(cmd, 0, "", "")
+
+    monkeypatch.setattr(peers.subprocess, "run", fake_run)
+    monkeypatch.setenv("DDPG_JAX_CACHE", str(tmp_path / "parent"))  # main points it elsewhere
+    out = tmp_path / "iso.json"
+    argv = ["--figures", "brax_sac,ours_score", "--score-tasks", "CartpoleSwingup:800:0,CartpoleSwingup:800:1"]
+    assert peers.main([*argv, "--isolate", "both", "--json", str(out), "--timeout", "5"]) == 0
+    meta, rows = rows_of(out)
+    assert meta["isolate"] == "both"
+    # seed 0: sac cold, sac warm, ours cold, ours warm; seed 1: sac cold fails (no warm), ours both
+    assert len(calls) == 7
+    caches = [c for _, c in calls]
+    assert caches[0] == caches[1] and caches[2] == caches[3] and caches[0] != caches[2]
+    assert len({caches[0], caches[2], caches[4], caches[5]}) == 4 and caches[5] == caches[6]
+    for cmd, _ in calls:
+        assert "--isolate" not in cmd and "--timeout" not in cmd and "--keep-cache" in cmd
+        assert cmd[-7:-4] == ["--figures", cmd[-6], "--score-tasks"] and cmd[-4].startswith("Cartpole")
+    assert [(r["figure"], r["process"]) for r in rows] == [
+        ("brax_sac", "cold"),
+        ("brax_sac", "warm"),
+        ("ours_score", "cold"),
+        ("ours_score", "warm"),
+        ("brax_sac_failed", "cold"),
+        ("ours_score", "cold"),
+        ("ours_score", "warm"),
+    ]
+    assert rows[4]["why"] == "RuntimeError: boom" and rows[4]["item"] == "CartpoleSwingup:800:1"
+    assert all(r["process_wall_s"] >= 0 for r in rows if "why" not in r)
+    assert peers._without(["--a", "1", "--isolate=cold", "--b", "--json", "x"], ("--isolate", "--json")) == [
+        "--a",
+        "1",
+        "--b",
+    ]
 
 
 def test_recipe_tiny_rows_per_candidate_and_seed(tmp_path, probe_env, capsys):

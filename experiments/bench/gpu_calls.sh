@@ -10,6 +10,7 @@
 #   PREACT=1e-2 bash experiments/bench/gpu_calls.sh recipe_cp5                 # issue #20, ~260 s (ran, session 17)
 #   bash experiments/bench/gpu_calls.sh recipe_ch                              # #20: cheetah, new fast vs old, ~500 s
 #   SEED=0 bash experiments/bench/gpu_calls.sh peers_ch                        # #20: cheetah vs Brax SAC, ~550 s
+#   SEEDS=0,1 bash experiments/bench/gpu_calls.sh peers_iso                    # #20: cartpole, a process per seed and side, cold then warm, ~450 s
 #   bash experiments/bench/gpu_calls.sh pixels_cp                              # issue #22, ~560 s
 #   RECIPE=num_envs=1024,... bash experiments/bench/gpu_calls.sh peers_cp   # issue #20, ~590 s
 #   bash experiments/bench/gpu_calls.sh anchors                                # issue #23, ~560 s
@@ -63,6 +64,9 @@ for job in "$@"; do
         --json $OUT/recipe_cheetah.json 2>&1 | tee $OUT/recipe_ch.log | grep -v "^  " | tail -8 ;;
     peers_ch) timeout 590 python3 -m experiments.bench.peers --figures brax_sac,ours_score --max-seconds 240 \
         --score-tasks CheetahRun:600:${SEED:-0} --json $OUT/peers_cheetah_s${SEED:-0}.json 2>&1 | tail -12 ;;
+    peers_iso) items=$(echo "${SEEDS:-0}" | tr ',' '\n' | sed 's/^/CartpoleSwingup:800:/' | paste -sd,)
+        timeout 590 python3 -m experiments.bench.peers --figures brax_sac,ours_score --max-seconds 150 --isolate both \
+        --score-tasks "$items" --json $OUT/peers_iso_cartpole_s$(echo ${SEEDS:-0} | tr , -).json 2>&1 | cut -c1-400 | tail -14 ;;
     start_short) timeout 130 python3 -m experiments.bench.compile_time --env cartpole_swingup --warm-runs 2 --breakdown --json $OUT/start_cartpole.json 2>&1 | tail -12
         timeout 170 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 1 --json $OUT/start_cheetah.json 2>&1 | tail -8 ;;
     autotune) XLA_FLAGS=--xla_gpu_autotune_level=0 timeout 120 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 0 --json $OUT/start_cheetah_autotune0.json 2>&1 | tail -6 ;;

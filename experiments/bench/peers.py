@@ -36,6 +36,7 @@ import math
 import os
 import shutil
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -126,6 +127,9 @@ def brax_sac_score(
     kwargs = {k: v for k, v in kwargs.items() if k in accepted}
     num_eval_envs = 4 if tiny else 128  # brax's default (Playground's notebook keeps it)
 
+    from ddpg_jax.host.driver import enable_compilation_cache
+
+    enable_compilation_cache()  # the directory ours uses: a warm process is warm for both sides
     env = registry.load(task, config_overrides={"impl": "jax"})
     curve: list[tuple[int, float, float]] = []
     hit: dict = {}
@@ -324,6 +328,32 @@ def ours_td3(
 # Driver --------------------------------------------------------------------------------------------
 
 
+def isolated(argv: list[str], figures: list[str], tasks: list[str], modes: list[str], timeout: float):
+    """Each figure × task item in fresh processes (`python -m experiments.bench.peers argv
+    --figures F --score-tasks ITEM --keep-cache`), over a new cache directory per pair: the first
+    process cold, then one more per further mode (warm). Yields each child's rows, tagged."""
+    for item in tasks:
+        for figure in figures:
+            cache = tempfile.mkdtemp(prefix="ddpg-jax-isolated-")
+            try:
+                for mode in modes:
+                    out = Path(cache) / f"rows-{mode}.json"
+                    child = [sys.executable, "-m", "experiments.bench.peers", *argv]
+                    child += ["--figures", figure, "--score-tasks", item, "--keep-cache", "--json", str(out)]
+                    env = {**os.environ, "DDPG_JAX_CACHE": str(Path(cache) / "cache")}
+                    t = time.perf_counter()
+                    proc = subprocess.run(child, env=env, capture_output=True, text=True, timeout=timeout)
+                    wall = time.perf_counter() - t
+                    if proc.returncode != 0 or not out.exists():
+                        tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
+                        yield {"figure": f"{figure}_failed", "item": item, "process": mode, "why": tail[0]}
+                        break
+                    for row in json.loads(out.read_text())["rows"]:
+                        yield {**row, "process": mode, "process_wall_s": wall}
+            finally:
+                shutil.rmtree(cache, ignore_errors=True)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tiny", action="store_true", help="CPU smoke-test sizes")
@@ -347,6 +377,13 @@ def main(argv=None) -> int:
     p.add_argument("--td3-hidden", default="400,300")
     p.add_argument("--td3-steps", type=int, default=25_600, help="env steps per timed call")
     p.add_argument("--keep-cache", action="store_true", help="keep our persistent compilation cache")
+    p.add_argument(
+        "--isolate",
+        choices=("cold", "both"),
+        default=None,
+        help="figure 4 with each task:seed of each side in fresh processes: cold, or cold then warm",
+    )
+    p.add_argument("--timeout", type=float, default=900.0, help="seconds per isolated process")
     args = p.parse_args(argv)
     configure_xla()  # the flags `ddpg-jax` runs with, before JAX's first computation
     if not args.keep_cache:
@@ -400,6 +437,15 @@ def main(argv=None) -> int:
         import brax.training.agents.sac.train  # noqa: F401
         import mujoco_playground.config.dm_control_suite_params  # noqa: F401
 
+    if args.isolate:
+        meta["isolate"] = args.isolate
+        child_argv = _without(sys.argv[1:] if argv is None else list(argv), ("--isolate", "--json", "--timeout"))
+        score_figures = [f for f in ("brax_sac", "ours_score") if f in figures]
+        modes = ["cold"] if args.isolate == "cold" else ["cold", "warm"]
+        for row in isolated(child_argv, score_figures, args.score_tasks.split(","), modes, args.timeout):
+            emit(row)
+        print(json.dumps(meta))
+        return 0
     tasks = []
     for item in args.score_tasks.split(","):
         task, threshold, *seed = item.split(":")
@@ -461,6 +507,19 @@ def main(argv=None) -> int:
             )
     print(json.dumps(meta))
     return 0
+
+
+def _without(argv: list[str], flags: tuple[str, ...]) -> list[str]:
+    """`argv` less `flags` and their values (`--flag value` or `--flag=value`)."""
+    out, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg in flags:
+            skip = True
+        elif not arg.startswith(tuple(f + "=" for f in flags)):
+            out.append(arg)
+    return out
 
 
 if __name__ == "__main__":
