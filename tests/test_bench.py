@@ -130,7 +130,8 @@ def test_peers_isolate_runs_each_side_and_seed_in_fresh_processes(tmp_path, monk
     monkeypatch.setattr(peers.subprocess, "run", fake_run)
     monkeypatch.setenv("DDPG_JAX_CACHE", str(tmp_path / "parent"))  # main points it elsewhere
     out = tmp_path / "iso.json"
-    argv = ["--figures", "brax_sac,ours_score", "--score-tasks", "CartpoleSwingup:800:0,CartpoleSwingup:800:1"]
+    items = "CartpoleSwingup:800:0,CartpoleSwingup:800:1"
+    argv = ["--figures", "brax_sac,ours_score", "--score-tasks", items]
     assert peers.main([*argv, "--isolate", "both", "--json", str(out), "--timeout", "5"]) == 0
     meta, rows = rows_of(out)
     assert meta["isolate"] == "both"

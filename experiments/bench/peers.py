@@ -439,7 +439,8 @@ def main(argv=None) -> int:
 
     if args.isolate:
         meta["isolate"] = args.isolate
-        child_argv = _without(sys.argv[1:] if argv is None else list(argv), ("--isolate", "--json", "--timeout"))
+        given = sys.argv[1:] if argv is None else list(argv)
+        child_argv = _without(given, ("--isolate", "--json", "--timeout"))
         score_figures = [f for f in ("brax_sac", "ours_score") if f in figures]
         modes = ["cold"] if args.isolate == "cold" else ["cold", "warm"]
         for row in isolated(child_argv, score_figures, args.score_tasks.split(","), modes, args.timeout):
