@@ -150,8 +150,9 @@ def gated_reset(done: jax.Array, reset: Callable[[], Any], current: Any) -> Any:
     """`reset()` where `done`, else `current`, evaluating `reset` only when needed.
 
     A `while_loop` of trip count 0 or 1 rather than `jnp.where` over both branches: under `vmap` the
-    loop runs only while some batch element is done, so a costly reset (Playground's cheetah
-    settles for 200 physics steps) is paid on the steps that end episodes, not on every step.
+    loop runs only while some batch element is done, so a costly reset (one that runs physics) is
+    paid on the steps that end episodes, not on every step. The MJX tasks fuse theirs into the
+    step's own loop instead (`physics.Physics.advance`), which keeps one copy of the physics.
     """
 
     def body(carry):

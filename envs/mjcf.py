@@ -7,7 +7,8 @@ None is registered yet. A task is a few lines::
     envs.register("my_task", _make)
 
 `reward(data, u)` and `observe(data)` read an `mjx.Data` already `mjx.forward`-ed at the state
-reached; `init_qpos(key, mj_model)` samples qpos (qvel starts at 0). x as in `envs.physics`.
+reached; `init_qpos(key, mj_model)` samples qpos (qvel starts at 0), and `settle` zero-control
+physics steps may follow it. x as in `envs.physics`.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ def make_env(
     ctrl_dt: float,
     episode_length: int = 1000,
     terminated: Callable[[mjx.Data], jax.Array] | None = None,
+    settle: int = 0,
 ) -> Env:
     """Compiles `xml` and wraps it as an `Env`; the physics step is the XML's `timestep`.
 
@@ -45,6 +47,8 @@ def make_env(
         ctrl_dt: seconds per control step; a multiple of the XML's timestep.
         episode_length: control steps per episode.
         terminated: `data -> bool []`; default: qpos or qvel non-finite.
+        settle: zero-control physics steps each reset runs from init_qpos's state (a body dropped
+            onto the floor comes to rest), inside the step where an episode ends.
     """
     mj_model = mujoco.MjModel.from_xml_string(xml)
     n_substeps = round(ctrl_dt / mj_model.opt.timestep)
@@ -66,7 +70,9 @@ def make_env(
     def is_terminal(x, data):
         return ~physics.is_finite(x) if terminated is None else jnp.asarray(terminated(data), bool)
 
-    model = model_over(physics, init=init, reward=reward, observe=observe, terminated=is_terminal)
+    model = model_over(
+        physics, init=init, reward=reward, observe=observe, terminated=is_terminal, settle=settle
+    )
     obs_shape = jax.eval_shape(lambda key: model.observe(init(key)), jax.random.key(0)).shape
     spec = EnvSpec(
         name, int(obs_shape[0]), int(mj_model.nu), int(episode_length), float(ctrl_dt), source="mjcf"

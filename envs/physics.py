@@ -86,6 +86,7 @@ class Advanced(NamedTuple):
     terminated: jax.Array  # [] bool, terminated(x)
     reset_obs: jax.Array  # [O] observation of the restart state (valid where done)
     done: jax.Array  # [] bool, truncating | terminated
+    reset_x: jax.Array  # [n] the restart state, after its settling steps (valid where done)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,6 +148,19 @@ class Physics:
             return mjx.rungekutta4(self.mjx_model, data)
         raise NotImplementedError(f"integrator {integrator.name} is not supported by MJX")
 
+    def at_rest(self, data: mjx.Data) -> jax.Array:
+        """x [n] of `data` with the control and the solver's warmstart zeroed: the state a reset
+        starts an episode from (a step from a state given without a warmstart starts cold too)."""
+        data = data.replace(ctrl=jnp.zeros_like(data.ctrl))
+        if self.layout.with_warmstart:
+            data = data.replace(qacc_warmstart=jnp.zeros_like(data.qacc_warmstart))
+        return self.layout.flatten(data)
+
+    def settle(self, x: jax.Array, steps: int) -> jax.Array:
+        """`steps` zero-control `mjx.step`s from x, then `at_rest`: [n] -> [n]."""
+        step = lambda _, data: self.integrate(mjx.forward(self.mjx_model, data))
+        return self.at_rest(jax.lax.fori_loop(0, steps, step, self.data(x)))
+
     def advance(
         self,
         x: jax.Array,
@@ -157,18 +171,21 @@ class Physics:
         observe: Callable[[mjx.Data], jax.Array],
         terminated: Callable[[jax.Array, mjx.Data], jax.Array],
         restart: tuple[jax.Array, jax.Array] | None = None,
+        settle: int = 0,
     ) -> Advanced:
         """Holds ctrl(u) for `repeats` control steps of `n_substeps` `mjx.step`s each, from x.
 
-        One `while_loop` whose body is `mjx.forward` then (until x' is reached) the integrator, so
+        One `while_loop` whose body is `mjx.forward` then (where a step is due) the integrator, so
         the compiled program holds a single copy of `forward`:
 
         - iterations 0 .. total-1 (total = repeats·n_substeps) are `mjx.step`s;
         - iteration total rebuilds the data from x' and forwards it: exactly `forward(x')`, which
           the reward, observation and termination read;
-        - with `restart=(x0, truncating)`, iteration total+1 runs only when the step ends the
-          episode (truncating or terminated(x')), and forwards x0 to observe it. Under `vmap` the
-          loop runs it only when some batch element resets.
+        - with `restart=(x0, truncating)`, the iterations after it run only when the step ends the
+          episode (truncating or terminated(x')): `settle` zero-control `mjx.step`s from x0 (total+1
+          .. total+settle; `Physics.settle`, which puts the result `at_rest`), then one that
+          forwards the restart state to observe it. Under `vmap` the loop runs them only while some
+          batch element resets.
 
         `reward(data)` is summed over the forwards that end each control step; `observe(data)` and
         `terminated(x, data)` are read at x'.
@@ -176,6 +193,8 @@ class Physics:
         ctrl = self.ctrl(u).astype(x.dtype)
         total = repeats * self.n_substeps
         x0, truncating = restart if restart is not None else (x, jnp.zeros((), bool))
+        settle = settle if restart is not None else 0
+        observed = total + 1 + settle  # the iteration that forwards the restart state
         select = lambda pred, a, b: jax.tree.map(lambda p, q: jnp.where(pred, p, q), a, b)
         obs_shape = jax.eval_shape(observe, self.make_data())
 
@@ -185,6 +204,10 @@ class Physics:
             x_reached = jnp.where(reached, self.layout.flatten(data), out.x)
             data = select(reached, self.data(x_reached), data)  # exactly what forward(x') sees
             data = select(i == total + 1, self.data(x0), data)
+            reset_x = out.reset_x
+            if settle:  # the settled state, rebuilt as forward(reset_x) would see it
+                reset_x = jnp.where(i == observed, self.at_rest(data), reset_x)
+                data = select(i == observed, self.data(reset_x), data)
             data = mjx.forward(self.mjx_model, data)
             at_end = (i > 0) & (i % self.n_substeps == 0) & (i <= total)
             obs = observe(data)
@@ -194,22 +217,23 @@ class Physics:
                 reward=out.reward + jnp.where(at_end, reward(data), 0.0).astype(x.dtype),
                 obs=jnp.where(reached, obs, out.obs),
                 terminated=jnp.where(reached, term, out.terminated),
-                reset_obs=jnp.where(i == total + 1, obs, out.reset_obs),
+                reset_obs=jnp.where(i == observed, obs, out.reset_obs),
                 done=jnp.where(reached, truncating | term, out.done),
+                reset_x=reset_x,
             )
-            data = select(i < total, self.integrate(data), data)
+            stepping = (i < total) | ((i > total) & (i < observed))
+            data = select(stepping, self.integrate(data), data)
             return i + 1, data, out
 
         def cond(carry):
             i, _, out = carry
             if restart is None:
                 return i <= total
-            return (i <= total) | ((i == total + 1) & out.done)
+            return (i <= total) | ((i > total) & (i <= observed) & out.done)
 
         zeros_obs = jnp.zeros(obs_shape.shape, obs_shape.dtype)
-        out = Advanced(
-            x, jnp.zeros((), x.dtype), zeros_obs, jnp.zeros((), bool), zeros_obs, jnp.zeros((), bool)
-        )
+        false = jnp.zeros((), bool)
+        out = Advanced(x, jnp.zeros((), x.dtype), zeros_obs, false, zeros_obs, false, x0)
         _, _, out = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), self.data(x, ctrl), out))
         return out
 
@@ -226,23 +250,27 @@ def model_over(
     observe: Callable[[mjx.Data], jax.Array],
     terminated: Callable[[jax.Array, mjx.Data], jax.Array],
     repeats: int = 1,
-    cheap_init: bool = True,
+    settle: int = 0,
 ) -> Model:
     """The `Model` of a task over `physics`: `transition` and `autoreset` run `Physics.advance`.
 
     Args:
         physics: the flat-state MJX model.
-        init: `key -> x [n]`.
+        init: `key -> x [n]`, the initial-state distribution before settling; it should run no
+            physics (`autoreset` samples it on every step and uses it where an episode ends).
         reward: `(data, u) -> r []`, on data forwarded at the state a control step reached (its
             ctrl is x's ctrl block, or zeros: control costs should read u).
         observe: `data -> obs [O]`, likewise.
         terminated: `(x, data) -> bool []`, likewise.
         repeats: control steps per `transition` (action repeat); rewards are summed.
-        cheap_init: `init` runs no physics, so `autoreset` samples it on every step and observes it
-            inside the step's loop; otherwise the reset runs in a gated loop of its own.
+        settle: zero-control physics steps a reset runs from init's state (Playground's cheetah
+            drops its body onto the floor for 200): `Model.init` is `Physics.settle(init(key))`,
+            and `autoreset` runs them inside the step's own loop, where an episode ends — so the
+            step's program holds one copy of the physics, not a second for the reset.
     """
 
-    init = traced_once(init)  # Playground's reset builds and forwards a whole `mjx.Data`: dead here
+    sample = traced_once(init)  # Playground's reset builds and forwards a whole `mjx.Data`: dead here
+    model_init = traced_once(lambda key: physics.settle(sample(key), settle)) if settle else sample
 
     def advance(x, u, restart=None):
         return physics.advance(
@@ -253,6 +281,7 @@ def model_over(
             observe=observe,
             terminated=terminated,
             restart=restart,
+            settle=settle,
         )
 
     def transition(x, u):
@@ -260,9 +289,8 @@ def model_over(
         return out.x, out.reward, out.obs, out.terminated
 
     def autoreset(x, u, reset_key, truncating):
-        x0 = init(reset_key)
-        out = advance(x, u, restart=(x0, truncating))
-        next_x = jnp.where(out.done, x0, out.x)
+        out = advance(x, u, restart=(sample(reset_key), truncating))
+        next_x = jnp.where(out.done, out.reset_x, out.x)
         return Stepped(
             out.x, out.reward, out.obs, out.terminated, next_x, jnp.where(out.done, out.reset_obs, out.obs)
         )
@@ -274,11 +302,5 @@ def model_over(
         return jnp.asarray(terminated(x, physics.forward(x)), bool)
 
     return make_model(
-        physics.layout.size,
-        physics.layout.nu,
-        init,
-        transition,
-        observe_x,
-        terminated_x,
-        autoreset if cheap_init else None,
+        physics.layout.size, physics.layout.nu, model_init, transition, observe_x, terminated_x, autoreset
     )

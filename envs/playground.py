@@ -30,9 +30,26 @@ from envs.physics import Layout, Physics, model_over
 # Tasks with acceleration-stage sensors whose observation reads none of them (checked against
 # Playground 0.2.0's source): keeping the control in x would only add dimensions.
 _IGNORES_ACC_SENSORS = frozenset({"HumanoidStand", "HumanoidWalk", "HumanoidRun"})
-# Tasks whose reset runs physics (cheetah settles for 200 steps): sampling one on every step to
-# fuse it into the step would cost that every step, so these reset in a gated loop of their own.
-_SETTLING_RESETS = frozenset({"CheetahRun"})
+
+
+def _cheetah_pose(mj_model: mujoco.MjModel):
+    """CheetahRun's initial pose before it settles: the root (x, z, pitch) at 0 and every other
+    joint uniform in its range, drawn as Playground's `reset` draws it (the key's second split)."""
+    nq = mj_model.nq
+    low, high = mj_model.jnt_range[3:, 0], mj_model.jnt_range[3:, 1]
+
+    def pose(key: jax.Array) -> jax.Array:
+        joints = jax.random.uniform(jax.random.split(key, 2)[1], (nq - 3,), minval=low, maxval=high)
+        return jnp.zeros(nq).at[3:].set(joints)
+
+    return pose
+
+
+# Tasks whose reset runs physics after sampling: (zero-control physics steps, the sampler of qpos
+# before them). Their `init` runs no physics, and the settling steps run inside the step's own
+# loop where an episode ends (`physics.model_over`), so the step holds one copy of MJX's pipeline.
+_SETTLING_RESETS = {"CheetahRun": (200, _cheetah_pose)}
+
 # Config keys that would make the task non-differentiable or change the observation's kind.
 _FIXED_KEYS = {"impl": "jax", "vision": False}
 
@@ -106,13 +123,16 @@ def make(task: str, name: str, **overrides: Any) -> Env:
     def obs_of(data):  # DM Control observations and rewards ignore the info dict
         return _flat_obs(loaded._get_obs(data, {}))
 
+    settle, pose = _SETTLING_RESETS.get(task, (0, None))
+    pose = pose and pose(mj_model)
+
     def init(key):
         # Playground's reset, but the solver's warmstart starts at zero (cold), as a step from any
         # state given without one would: then no forward pass is needed and XLA drops reset's.
-        data = loaded.reset(key).data
-        if physics.layout.with_warmstart:
-            data = data.replace(qacc_warmstart=jnp.zeros_like(data.qacc_warmstart))
-        return physics.layout.flatten(data.replace(ctrl=jnp.zeros_like(data.ctrl)))
+        if pose is None:
+            return physics.at_rest(loaded.reset(key).data)
+        data = make_data()
+        return physics.layout.flatten(data.replace(qpos=pose(key).astype(data.qpos.dtype)))
 
     model = model_over(
         physics,
@@ -121,7 +141,7 @@ def make(task: str, name: str, **overrides: Any) -> Env:
         observe=obs_of,
         terminated=lambda x, data: ~physics.is_finite(x),
         repeats=repeat,
-        cheap_init=task not in _SETTLING_RESETS,
+        settle=settle,
     )
     # Traces `_get_obs` alone on an empty `Data` (no physics): the observation's size.
     obs_shape = jax.eval_shape(obs_of, make_data()).shape

@@ -477,6 +477,54 @@ def test_mjcf_task_registers_and_steps():
     np.testing.assert_array_equal(s.obs, [0.0, 0.0])
 
 
+def test_settling_reset_runs_in_the_step_and_equals_the_hand_derived_fall():
+    # A unit mass under unit acceleration along its slide, semi-implicit Euler, h = 0.01: after k
+    # steps from rest v_k = 0.01·k and p_k = 1e-4·k(k+1)/2. The reset settles 4 steps: x0 = [0.001,
+    # 0.04]. A control step is 2 substeps (ctrl_dt 0.02) and an episode 2 control steps.
+    from envs import mjcf
+
+    env = mjcf.make_env(
+        "test/falling",
+        _SLIDER_XML.replace('gravity="0 0 0"', 'gravity="1 0 0"'),
+        reward=lambda data, u: data.qpos[0],
+        observe=lambda data: jnp.concatenate([data.qpos, data.qvel]),
+        init_qpos=lambda key, m: jnp.zeros(m.nq),
+        ctrl_dt=0.02,
+        episode_length=2,
+        settle=4,
+    )
+    x0 = [1e-4 * 10, 0.04]
+    np.testing.assert_allclose(env.model.init(jax.random.key(0)), x0, rtol=1e-5)
+    _, _, reset, step = _compiled(env)
+    s = reset(jax.random.key(0))
+    np.testing.assert_allclose(s.obs, x0, rtol=1e-5)
+    s = step(s, jnp.array([0.0]))  # 6 steps from rest
+    np.testing.assert_allclose(s.obs, [1e-4 * 21, 0.06], rtol=1e-5)
+    s = step(s, jnp.array([0.0]))  # 8 steps from rest, truncated: back to the settled start
+    assert bool(s.truncated) and int(s.t) == 0
+    np.testing.assert_allclose(s.final_obs, [1e-4 * 36, 0.08], rtol=1e-5)
+    np.testing.assert_allclose(s.physics, x0, rtol=1e-5)
+    np.testing.assert_allclose(s.obs, x0, rtol=1e-5)
+    # one copy of the physics: the step is the transition plus bookkeeping, not a second pipeline
+    u = jnp.array([0.0])
+    assert _equations(env.step, s, u) < 1.5 * _equations(env.model.transition, s.physics, u)
+
+
+def _equations(fn, *args) -> int:
+    """Equations in fn's jaxpr, those of nested jaxprs (loop bodies, branches) included."""
+
+    def walk(jaxpr):
+        total = len(jaxpr.eqns)
+        for eqn in jaxpr.eqns:
+            for value in eqn.params.values():
+                for v in value if isinstance(value, tuple | list) else (value,):
+                    sub = v if hasattr(v, "eqns") else getattr(v, "jaxpr", None)
+                    total += walk(sub) if hasattr(sub, "eqns") else 0
+        return total
+
+    return walk(jax.make_jaxpr(fn)(*args).jaxpr)
+
+
 def test_batched_equals_nested_vmaps_bitwise_and_traces_the_step_once():
     """`envs.batched`: under an outer `vmap` (the host's run axis) the results are bitwise those of
     plain nested `vmap`s on the CPU, and the physics' Python runs once for every program and
