@@ -158,8 +158,8 @@ class Physics:
 
     def settle(self, x: jax.Array, steps: int) -> jax.Array:
         """`steps` zero-control `mjx.step`s from x, then `at_rest`: [n] -> [n]."""
-        step = lambda _, data: self.integrate(mjx.forward(self.mjx_model, data))
-        return self.at_rest(jax.lax.fori_loop(0, steps, step, self.data(x)))
+        step = lambda _, x: self.layout.flatten(self.integrate(mjx.forward(self.mjx_model, self.data(x))))
+        return self.at_rest(self.data(jax.lax.fori_loop(0, steps, step, x)))
 
     def advance(
         self,
