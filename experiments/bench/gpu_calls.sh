@@ -9,6 +9,7 @@
 #   bash experiments/bench/gpu_calls.sh recipe_cp                              # issue #20, ~450 s
 #   PREACT=1e-2 bash experiments/bench/gpu_calls.sh recipe_cp5                 # issue #20, ~260 s (ran, session 17)
 #   bash experiments/bench/gpu_calls.sh recipe_ch                              # #20: cheetah, new fast vs old, ~500 s
+#   bash experiments/bench/gpu_calls.sh start_ch recipe_ch1                    # #19 + #20: cheetah start, then the new fast alone, ~450 s
 #   SEED=0 bash experiments/bench/gpu_calls.sh peers_ch                        # #20: cheetah vs Brax SAC, ~550 s
 #   SEEDS=0,1 bash experiments/bench/gpu_calls.sh peers_iso                    # #20: cartpole, a process per seed and side, cold then warm, ~450 s
 #   bash experiments/bench/gpu_calls.sh pixels_cp                              # issue #22, ~560 s
@@ -63,6 +64,8 @@ for job in "$@"; do
         --candidate "fast=" \
         --candidate "fast_old=n_step=1,noise_sigma_max=0,noise_sigma_min=0,actor_preact_l2=0" \
         --json $OUT/recipe_cheetah.json 2>&1 | tee $OUT/recipe_ch.log | grep -v "^  " | tail -8 ;;
+    recipe_ch1) timeout 300 python3 -m experiments.bench.recipe --env cheetah_run --threshold 600 --max-seconds 150 --after 2 \
+        --candidate "fast=" --json $OUT/recipe_cheetah_new.json 2>&1 | tee $OUT/recipe_ch1.log | grep -v "^  " | tail -6 ;;
     peers_ch) timeout 590 python3 -m experiments.bench.peers --figures brax_sac,ours_score --max-seconds 240 \
         --score-tasks CheetahRun:600:${SEED:-0} --json $OUT/peers_cheetah_s${SEED:-0}.json 2>&1 | tail -12 ;;
     peers_iso) items=$(echo "${SEEDS:-0}" | tr ',' '\n' | sed 's/^/CartpoleSwingup:800:/' | paste -sd,)
