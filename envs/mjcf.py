@@ -58,7 +58,7 @@ def make_env(
     physics = Physics(
         mj_model=mj_model,
         mjx_model=mjx.put_model(mj_model, impl="jax"),
-        layout=Layout.of(mj_model, make_data(), with_ctrl=False),
+        layout=Layout.of(mj_model, jax.eval_shape(make_data), with_ctrl=False),
         n_substeps=n_substeps,
         make_data=make_data,
     )

@@ -42,7 +42,8 @@ class Layout:
 
     @classmethod
     def of(cls, mj_model: mujoco.MjModel, data: mjx.Data, *, with_ctrl: bool) -> Layout:
-        """The layout for `mj_model`; `data` (an empty `mjx.Data`) tells whether contacts are solved."""
+        """The layout for `mj_model`; `data` (an empty `mjx.Data`, or its shapes: `jax.eval_shape`)
+        tells whether contacts are solved."""
         impl = getattr(data, "_impl", data)  # MJX >= 3.3 keeps the JAX-only fields in `_impl`
         solves = impl.efc_J.shape[0] > 0
         with_warmstart = solves and impl.contact.dist.shape[0] > 0

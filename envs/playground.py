@@ -115,7 +115,7 @@ def make(task: str, name: str, **overrides: Any) -> Env:
     physics = Physics(
         mj_model=mj_model,
         mjx_model=loaded.mjx_model,
-        layout=Layout.of(mj_model, make_data(), with_ctrl=with_ctrl),
+        layout=Layout.of(mj_model, jax.eval_shape(make_data), with_ctrl=with_ctrl),
         n_substeps=loaded.n_substeps,
         make_data=make_data,
     )
@@ -144,7 +144,7 @@ def make(task: str, name: str, **overrides: Any) -> Env:
         settle=settle,
     )
     # Traces `_get_obs` alone on an empty `Data` (no physics): the observation's size.
-    obs_shape = jax.eval_shape(obs_of, make_data()).shape
+    obs_shape = jax.eval_shape(lambda: obs_of(make_data())).shape
     spec = EnvSpec(
         name=name,
         obs_dim=int(obs_shape[0]),
