@@ -72,6 +72,7 @@ for job in "$@"; do
         timeout 590 python3 -m experiments.bench.peers --figures brax_sac,ours_score --max-seconds 150 --isolate both \
         --score-tasks "$items" --json $OUT/peers_iso_cartpole_s$(echo ${SEEDS:-0} | tr , -).json 2>&1 | cut -c1-400 | tail -14 ;;
     start_ch) timeout 240 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 1 --breakdown --json $OUT/start_cheetah.json 2>&1 | tail -10 ;;
+    start_ch0) timeout 150 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 0 --json $OUT/start_cheetah_cold.json 2>&1 | tail -4 ;;
     start_short) timeout 130 python3 -m experiments.bench.compile_time --env cartpole_swingup --warm-runs 2 --breakdown --json $OUT/start_cartpole.json 2>&1 | tail -12
         timeout 170 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 1 --json $OUT/start_cheetah.json 2>&1 | tail -8 ;;
     autotune) XLA_FLAGS=--xla_gpu_autotune_level=0 timeout 120 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 0 --json $OUT/start_cheetah_autotune0.json 2>&1 | tail -6 ;;
