@@ -24,7 +24,7 @@ sys.path.insert(0, str(ROOT))  # `experiments` is a top-level package of the rep
 from probes import Probe  # noqa: E402
 
 import ddpg_jax.host.driver  # noqa: E402
-from experiments.bench import compile_time, kernel, memory, peers, recipe  # noqa: E402
+from experiments.bench import compile_time, kernel, memory, peers, recipe, rollout  # noqa: E402
 from experiments.bench import run as bench_run  # noqa: E402
 
 TESTS = Path(__file__).parent
@@ -159,6 +159,21 @@ def test_peers_isolate_runs_each_side_and_seed_in_fresh_processes(tmp_path, monk
         "1",
         "--b",
     ]
+
+
+def test_rollout_row_counts_the_episodes_of_the_probe(tmp_path, monkeypatch):
+    # "two_step": reward 1 on the second step of each 2-step episode; 25 steps of 3 envs end 12
+    # episodes each, so 36 ends and a reward sum of 36 in every timed call.
+    import envs
+
+    monkeypatch.setattr(envs, "make", lambda name: Probe("two_step"))
+    out = tmp_path / "rollout.json"
+    argv = ["--env", "probe", "--envs", "3", "--steps", "25", "--repeats", "2", "--json", str(out)]
+    assert rollout.main(argv) == 0
+    _, (row,) = rows_of(out)
+    positive(row, "compile_s", "env_steps_per_s")
+    assert len(row["run_s"]) == 2 and (row["envs"], row["steps"]) == (3, 25)
+    assert row["resets"] == 36 and row["reward_sum"] == 36.0
 
 
 def test_recipe_tiny_rows_per_candidate_and_seed(tmp_path, probe_env, capsys):
