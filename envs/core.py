@@ -118,7 +118,7 @@ def make_model(
     def default_autoreset(x, u, reset_key, truncating):
         x1, reward, obs1, term = transition(x, u)
         next_x, next_obs = gated_reset(
-            term | truncating, lambda: _init_observed(init, observe, reset_key), (x1, obs1)
+            term | truncating, lambda key: _init_observed(init, observe, key), (x1, obs1), reset_key
         )
         return Stepped(x1, reward, obs1, term, next_x, next_obs)
 
@@ -146,19 +146,23 @@ def _init_observed(init, observe, key):
     return x0, observe(x0)
 
 
-def gated_reset(done: jax.Array, reset: Callable[[], Any], current: Any) -> Any:
-    """`reset()` where `done`, else `current`, evaluating `reset` only when needed.
+def gated_reset(done: jax.Array, reset: Callable[..., Any], current: Any, *operands: Any) -> Any:
+    """`reset(*operands)` where `done`, else `current`, evaluating `reset` only when needed.
 
     A `while_loop` of trip count 0 or 1 rather than `jnp.where` over both branches: under `vmap` the
     loop runs only while some batch element is done, so a costly reset (one that runs physics) is
-    paid on the steps that end episodes, not on every step. The MJX tasks fuse theirs into the
-    step's own loop instead (`physics.Physics.advance`), which keeps one copy of the physics.
+    paid on the steps that end episodes, not on every step. The operands pass through an
+    `optimization_barrier` with the loop's carry: otherwise the reset, a function of loop-invariant
+    inputs alone, is hoisted out of the batched loop by XLA and runs on every step (measured on the
+    CPU: a vmapped reset behind an all-false `done` cost as much as the reset itself). The MJX
+    tasks fuse theirs into the step's own loop instead (`physics.Physics.advance`).
     """
 
     def body(carry):
-        return jnp.zeros((), bool), reset()
+        _, current, operands = jax.lax.optimization_barrier(carry)
+        return jnp.zeros((), bool), reset(*operands), operands
 
-    return jax.lax.while_loop(lambda carry: carry[0], body, (done, current))[1]
+    return jax.lax.while_loop(lambda carry: carry[0], body, (done, current, operands))[1]
 
 
 def check_action(action: jax.Array, act_dim: int) -> None:
