@@ -124,7 +124,7 @@ def make(task: str, name: str, **overrides: Any) -> Env:
         return _flat_obs(loaded._get_obs(data, {}))
 
     settle, pose = _SETTLING_RESETS.get(task, (0, None))
-    pose = pose and pose(mj_model)
+    pose = pose(mj_model) if pose else None
 
     def init(key):
         # Playground's reset, but the solver's warmstart starts at zero (cold), as a step from any

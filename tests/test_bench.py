@@ -24,7 +24,7 @@ sys.path.insert(0, str(ROOT))  # `experiments` is a top-level package of the rep
 from probes import Probe  # noqa: E402
 
 import ddpg_jax.host.driver  # noqa: E402
-from experiments.bench import compile_time, kernel, memory, peers, recipe, rollout  # noqa: E402
+from experiments.bench import compile_time, isolate, kernel, memory, peers, recipe, rollout  # noqa: E402
 from experiments.bench import run as bench_run  # noqa: E402
 
 TESTS = Path(__file__).parent
@@ -127,7 +127,7 @@ def test_peers_isolate_runs_each_side_and_seed_in_fresh_processes(tmp_path, monk
         json_path.write_text(json.dumps({"meta": {}, "rows": [{"figure": figure, "n": len(calls)}]}))
         return subprocess.CompletedProcess(cmd, 0, "", "")
 
-    monkeypatch.setattr(peers.subprocess, "run", fake_run)
+    monkeypatch.setattr(isolate.subprocess, "run", fake_run)
     monkeypatch.setenv("DDPG_JAX_CACHE", str(tmp_path / "parent"))  # main points it elsewhere
     out = tmp_path / "iso.json"
     items = "CartpoleSwingup:800:0,CartpoleSwingup:800:1"
@@ -154,7 +154,7 @@ def test_peers_isolate_runs_each_side_and_seed_in_fresh_processes(tmp_path, monk
     ]
     assert rows[4]["why"] == "RuntimeError: boom" and rows[4]["item"] == "CartpoleSwingup:800:1"
     assert all(r["process_wall_s"] >= 0 for r in rows if "why" not in r)
-    assert peers._without(["--a", "1", "--isolate=cold", "--b", "--json", "x"], ("--isolate", "--json")) == [
+    assert isolate.without(["--a", "1", "--isolate=cold", "--b", "--json", "x"], ("--isolate", "--json")) == [
         "--a",
         "1",
         "--b",

@@ -36,7 +36,6 @@ import math
 import os
 import shutil
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -45,6 +44,7 @@ import types
 from pathlib import Path
 
 from experiments.bench.compile_time import configure_xla
+from experiments.bench.isolate import isolated, without
 
 # Playground task -> our registry name for the same task (impl="jax" on both sides).
 OUR_NAMES = {
@@ -328,32 +328,6 @@ def ours_td3(
 # Driver --------------------------------------------------------------------------------------------
 
 
-def isolated(argv: list[str], figures: list[str], tasks: list[str], modes: list[str], timeout: float):
-    """Each figure × task item in fresh processes (`python -m experiments.bench.peers argv
-    --figures F --score-tasks ITEM --keep-cache`), over a new cache directory per pair: the first
-    process cold, then one more per further mode (warm). Yields each child's rows, tagged."""
-    for item in tasks:
-        for figure in figures:
-            cache = tempfile.mkdtemp(prefix="ddpg-jax-isolated-")
-            try:
-                for mode in modes:
-                    out = Path(cache) / f"rows-{mode}.json"
-                    child = [sys.executable, "-m", "experiments.bench.peers", *argv]
-                    child += ["--figures", figure, "--score-tasks", item, "--keep-cache", "--json", str(out)]
-                    env = {**os.environ, "DDPG_JAX_CACHE": str(Path(cache) / "cache")}
-                    t = time.perf_counter()
-                    proc = subprocess.run(child, env=env, capture_output=True, text=True, timeout=timeout)
-                    wall = time.perf_counter() - t
-                    if proc.returncode != 0 or not out.exists():
-                        tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
-                        yield {"figure": f"{figure}_failed", "item": item, "process": mode, "why": tail[0]}
-                        break
-                    for row in json.loads(out.read_text())["rows"]:
-                        yield {**row, "process": mode, "process_wall_s": wall}
-            finally:
-                shutil.rmtree(cache, ignore_errors=True)
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tiny", action="store_true", help="CPU smoke-test sizes")
@@ -440,10 +414,17 @@ def main(argv=None) -> int:
     if args.isolate:
         meta["isolate"] = args.isolate
         given = sys.argv[1:] if argv is None else list(argv)
-        child_argv = _without(given, ("--isolate", "--json", "--timeout"))
+        child_argv = without(given, ("--isolate", "--json", "--timeout"))
         score_figures = [f for f in ("brax_sac", "ours_score") if f in figures]
         modes = ["cold"] if args.isolate == "cold" else ["cold", "warm"]
-        for row in isolated(child_argv, score_figures, args.score_tasks.split(","), modes, args.timeout):
+        for row in isolated(
+            "experiments.bench.peers",
+            child_argv,
+            score_figures,
+            args.score_tasks.split(","),
+            modes,
+            args.timeout,
+        ):
             emit(row)
         print(json.dumps(meta))
         return 0
@@ -508,19 +489,6 @@ def main(argv=None) -> int:
             )
     print(json.dumps(meta))
     return 0
-
-
-def _without(argv: list[str], flags: tuple[str, ...]) -> list[str]:
-    """`argv` less `flags` and their values (`--flag value` or `--flag=value`)."""
-    out, skip = [], False
-    for arg in argv:
-        if skip:
-            skip = False
-        elif arg in flags:
-            skip = True
-        elif not arg.startswith(tuple(f + "=" for f in flags)):
-            out.append(arg)
-    return out
 
 
 if __name__ == "__main__":
