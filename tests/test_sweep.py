@@ -334,7 +334,16 @@ def test_eval_restores_the_checkpoint_and_reports_returns(tmp_path, capsys, monk
     assert "note: total_steps=700 runs as 768 env steps: 256 of warm-up, then 2 whole chunks of 256" in err
     # the start's phases, in the order they ran (compile_time reads them from the process start)
     timeline = json.loads((out / "summary.json").read_text())["timeline"]
-    phases = ["drive", "compiled", "warmed_up", "checkpointed", "first_chunk", "first_evaluation"]
+    phases = [
+        "drive",
+        "set_up",
+        "compiled",
+        "initialized",
+        "warmed_up",
+        "checkpointed",
+        "first_chunk",
+        "first_evaluation",
+    ]
     assert sorted(timeline, key=timeline.get) == phases
     assert cli.main(["eval", str(out), "--episodes", "8"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

@@ -270,6 +270,7 @@ def drive(
 
     keys, hps = place(keys), place(hps)
     cache = ProgramCache(enabled=program_cache)
+    timeline["set_up"] = time.time()
     built = programs.build(trainer, cfg, mb, env, keys, hps, sharding, cache)
     timeline["compiled"] = time.time()
     cache.record(str(state_dir))
@@ -318,7 +319,9 @@ def drive(
             ]
             logger.last_return = carried[-1] if carried else None
     else:
-        state = jax.block_until_ready(warmup(init(keys, hps), hps))
+        state = jax.block_until_ready(init(keys, hps))
+        timeline["initialized"] = time.time()
+        state = jax.block_until_ready(warmup(state, hps))
         timeline["warmed_up"] = time.time()
         # A first checkpoint before any update: a run never ends without one to fall back to.
         ckpt.save(warmup_steps, state, {"chunks_done": 0, "histories": histories})

@@ -7,8 +7,9 @@ A run directory (`ddpg-jax train`, or one run of a sweep) holds
                      episode_length, dt), ["sweep": {"label", "point"}]}
     metrics.jsonl    one object per chunk (CleanRL-style keys: step, charts/..., losses/..., eval/...)
     summary.json     final and best evaluation return, env steps, wall and compile seconds, device,
-                     "timeline": epoch seconds where the start's phases ended (drive, compiled,
-                     warmed_up and checkpointed or restored, first_chunk, first_evaluation)
+                     "timeline": epoch seconds where the start's phases ended (drive, set_up,
+                     compiled, then initialized, warmed_up, checkpointed — or restored —,
+                     first_chunk, first_evaluation)
     checkpoints/     orbax steps of the whole carry (`host.checkpoint`)
     plots/, tb/      learning curves and TensorBoard events
 

@@ -275,6 +275,12 @@ def main(argv=None, *, launcher: Callable[[list[str]], list[str]] = cli_command)
     p.add_argument("--total-steps", type=int, default=1, help="1: the warm-up and one chunk")
     p.add_argument("--set", action="append", default=[], help="KEY=VALUE for `train --set` (repeatable)")
     p.add_argument("--warm-runs", type=int, default=1, help="runs after the cold one")
+    p.add_argument(
+        "--warm-xla",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="a warm run with --no-program-cache after the cold one (XLA's cache alone)",
+    )
     p.add_argument("--cache-dir", type=Path, default=None, help="default: a new temporary directory")
     p.add_argument("--timeout", type=float, default=600.0, help="seconds per process")
     p.add_argument(
@@ -315,7 +321,7 @@ def main(argv=None, *, launcher: Callable[[list[str]], list[str]] = cli_command)
     emit = Rows(args.json, meta).emit
 
     try:
-        labels = ["cold", "warm_xla"] + [
+        labels = ["cold", *(["warm_xla"] if args.warm_xla else [])] + [
             "warm" if args.warm_runs == 1 else f"warm_{i}" for i in range(1, args.warm_runs + 1)
         ]
         for i, label in enumerate(labels):
