@@ -83,6 +83,11 @@ class Config:
     eval_episodes: int = 10
     """Separate evaluation environments, one episode each, per evaluation (0: auto, `eval_envs`: one
     per training env on a GPU, which shares the training step's trace; 8 on the CPU)."""
+    eval_inline: bool = False
+    """Evaluate inside the training chunk (`ddpg_jax.inline_eval`): `eval_envs` episodes per
+    evaluation step beside the training envs, in staggered groups each acting with a snapshot of
+    the actor; each evaluation is logged in the chunk it ends in, with the iteration of its
+    snapshot, and no separate evaluation program is built or run."""
     checkpoint_every: int = 5
     """Save a checkpoint every this many chunks (and at the end)."""
     keep_checkpoints: int = 3

@@ -8,6 +8,8 @@
     state, metrics = trainer.chunk(state, hp)     # cfg.steps_per_chunk iterations of
                                                   #   act → env.step → replay.add → U × update
     state, evaluation = trainer.evaluate(state, hp)  # deterministic policy on separate eval envs
+                                                  #   (with cfg.eval_inline: inside the chunk,
+                                                  #   `ddpg_jax.inline_eval`; no separate program)
     final, history = trainer.train(key, hp)       # all of the above, as one function
 
 Every function is pure, so `jax.jit` compiles each once per `Config` and `jax.vmap` batches them over
@@ -29,7 +31,7 @@ import jax
 import jax.numpy as jnp
 
 import envs
-from ddpg_jax import agents
+from ddpg_jax import agents, inline_eval
 from ddpg_jax.config import Config, HParams
 from ddpg_jax.noise import NoiseParams, make_noise
 from ddpg_jax.replay import StepBatch, make_replay
@@ -54,6 +56,7 @@ class TrainState(NamedTuple):
     iteration: jax.Array  # [] int32, vectorised env steps taken (env steps = iteration · E)
     episode_return: jax.Array  # [E] running undiscounted return of the current episodes
     ext: Any = None  # the plug-in's state; None without one
+    evaluation: Any = None  # inline_eval.InlineEval with cfg.eval_inline; None without
 
 
 class Plugin(NamedTuple):
@@ -128,16 +131,27 @@ def make_train(
     noise = make_noise(cfg.noise, act_dim, sigma_range=cfg.noise_sigma_range)
     reset_envs, step_envs = envs.batched(env)  # one flat env axis under the host's run vmap
     eval_envs = cfg.eval_envs(jax.default_backend())
+    length = episode_length(cfg, env)
+    # Inline evaluation: G·V eval envs stepped beside the training envs, in the same batched step.
+    schedule = inline_eval.Schedule.of(eval_envs, length, cfg.steps_per_chunk) if cfg.eval_inline else None
     # Keys split per iteration: the plug-in's comes last and only when there is one, so the plain
     # loop's streams do not depend on plug-ins existing.
     extra = 0 if plugin is None else 1
 
     def init(key: jax.Array, hp: HParams) -> TrainState:
         agent_key, env_key, train_key, eval_key = jax.random.split(key, 4)
+        agent_state = agent.init(agent_key, spec, agent_cfg, hp)
+        env_keys = jax.random.split(env_key, num_envs)
+        if schedule is not None:  # one reset for all: the eval envs' keys from the eval stream
+            eval_key, inline_key = jax.random.split(eval_key)
+            env_keys = jnp.concatenate([env_keys, jax.random.split(inline_key, schedule.envs)])
+        env_states = reset_envs(env_keys)
+        if schedule is not None:
+            env_states, eval_states = _split(env_states, num_envs)
         state = TrainState(
-            agent=agent.init(agent_key, spec, agent_cfg, hp),
+            agent=agent_state,
             replay=replay.init(),
-            env=reset_envs(jax.random.split(env_key, num_envs)),
+            env=env_states,
             noise=noise.init(num_envs, jax.random.fold_in(key, NOISE_STREAM)),
             key=train_key,
             eval_key=eval_key,
@@ -146,6 +160,8 @@ def make_train(
         )
         if plugin is not None:
             state = state._replace(ext=plugin.init(jax.random.fold_in(key, PLUGIN_STREAM), hp))
+        if schedule is not None:
+            state = state._replace(evaluation=inline_eval.init(schedule, agent, agent_state, eval_states))
         return state
 
     def observe(state: TrainState) -> TrainState:
@@ -154,10 +170,22 @@ def make_train(
             return state
         return state._replace(agent=agent.observe(state.agent, state.env.obs))
 
-    def collect(state: TrainState, action: jax.Array, noise_state: Any, key: jax.Array):
+    def step(state: TrainState, action: jax.Array, *, learning: bool) -> tuple[Any, Any]:
+        """(training envs stepped with `action` [E, A], inline eval envs stepped or None): one
+        batched step of both, the eval envs acting with their snapshots' μ (`inline_eval.act`)."""
+        if state.evaluation is None:
+            return step_envs(state.env, action), None
+        eval_states, eval_actions = inline_eval.act(
+            schedule, agent, state.agent, state.evaluation, learning=learning
+        )
+        both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), state.env, eval_states)
+        return _split(step_envs(both, jnp.concatenate([action, eval_actions])), num_envs)
+
+    def collect(state: TrainState, action: jax.Array, noise_state: Any, key: jax.Array, *, learning: bool):
         """Step all envs with `action` [E, A], insert into replay, track finished episodes; `key`
-        draws the scales of the ended episodes' next noise (per-env scales only)."""
-        env_state = step_envs(state.env, action)
+        draws the scales of the ended episodes' next noise (per-env scales only). Returns the new
+        state, the step's counters and the inline eval envs stepped (None without)."""
+        env_state, eval_stepped = step(state, action, learning=learning)
         batch, stats, episode_return = _record_step(state.env.obs, action, env_state, state.episode_return)
         done = env_state.terminated | env_state.truncated
         state = state._replace(
@@ -167,7 +195,7 @@ def make_train(
             iteration=state.iteration + 1,
             episode_return=episode_return,
         )
-        return state, stats
+        return state, stats, eval_stepped
 
     def extend(before, action, after, key, hp, *, learning: bool) -> tuple[TrainState, Metrics]:
         """The plug-in's observe and update hooks on the step from `before` to `after`."""
@@ -183,9 +211,13 @@ def make_train(
             key, act_key, *ext_key = jax.random.split(state.key, 2 + extra)
             action = jax.random.uniform(act_key, (num_envs, act_dim), minval=-1.0, maxval=1.0)
             state = observe(state)
-            after, _ = collect(state._replace(key=key), action, state.noise, act_key)
+            after, _, eval_stepped = collect(
+                state._replace(key=key), action, state.noise, act_key, learning=False
+            )
             if plugin is not None:
                 after, _ = extend(state, action, after, ext_key[0], hp, learning=False)
+            if eval_stepped is not None:  # stepped for the shared trace; nothing recorded yet
+                after = after._replace(evaluation=after.evaluation._replace(envs=eval_stepped))
             return after, None
 
         state, _ = jax.lax.scan(one, state, None, length=cfg.warmup_iterations)
@@ -201,7 +233,9 @@ def make_train(
         if plugin is not None:
             act_key, ext_key = jax.random.split(ext_key[0])
             action, ext_stats = plugin.act(state, action, act_key, hp)
-        after, stats = collect(state._replace(key=key), action, noise_state, noise_key)
+        after, stats, eval_stepped = collect(
+            state._replace(key=key), action, noise_state, noise_key, learning=True
+        )
         if plugin is not None:
             after, more = extend(state, action, after, ext_key, hp, learning=True)
             ext_stats = {**ext_stats, **more}
@@ -216,22 +250,28 @@ def make_train(
             )
             after = after._replace(agent=agent_state)
             stats = {**stats, **metrics}
+        if eval_stepped is not None:
+            evaluation = inline_eval.record(
+                schedule, agent, after.evaluation, eval_stepped, after.agent, after.iteration, hp.gamma
+            )
+            after = after._replace(evaluation=evaluation)
         return after, (stats, ext_stats)
 
     def chunk(state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
+        reported = None if state.evaluation is None else state.evaluation.reported
         state, (per_iter, ext_per_iter) = jax.lax.scan(
             lambda s, _: iteration(s, hp), state, None, length=cfg.steps_per_chunk
         )
         out = _reduce_chunk(per_iter, state)
         if plugin is not None:
             out.update(plugin.reduce(ext_per_iter, state))
+        if state.evaluation is not None:
+            out.update(inline_eval.metrics(state.evaluation, reported))
         return state, out
 
     def evaluate(state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
         eval_key, episodes_key = jax.random.split(state.eval_key)
-        metrics = evaluate_policy(
-            env, agent, state.agent, episodes_key, eval_envs, hp, episode_length(cfg, env)
-        )
+        metrics = evaluate_policy(env, agent, state.agent, episodes_key, eval_envs, hp, length)
         return state._replace(eval_key=eval_key), metrics
 
     def train(key: jax.Array, hp: HParams) -> tuple[TrainState, Metrics]:
@@ -239,6 +279,8 @@ def make_train(
 
         def one_chunk(state: TrainState, _) -> tuple[TrainState, Metrics]:
             state, metrics = chunk(state, hp)
+            if schedule is not None:  # evaluated inside the chunk
+                return state, metrics
             state, evaluation = evaluate(state, hp)
             return state, {**metrics, **evaluation}
 
@@ -247,6 +289,11 @@ def make_train(
     return Trainer(
         init=init, warmup=warmup, chunk=chunk, evaluate=evaluate, train=train, cfg=cfg, agent=agent
     )
+
+
+def _split(states: Any, n: int) -> tuple[Any, Any]:
+    """(the first n, the rest) of a batch of env states [N, ...]."""
+    return jax.tree.map(lambda x: x[:n], states), jax.tree.map(lambda x: x[n:], states)
 
 
 def run_updates(

@@ -183,6 +183,7 @@ def everything(**kw):
         noise_sigma_min=0.05,
         noise_sigma_max=0.6,
         bf16=True,
+        eval_inline=True,  # the evaluation inside the chunk, its snapshots and rounds in the carry
         **C51,
         **kw,
     )

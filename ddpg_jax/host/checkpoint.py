@@ -173,19 +173,24 @@ def latest_env_steps(run_dir: str | Path) -> int | None:
 
 def _stored_layout(target: Any, stored: set[str] | None) -> tuple[Any, Any]:
     """(the restore target in the layout on disk, a function from what orbax returns to `target`'s
-    type). A format-1 carry lacks `ext`: a plain run's has no such field, a model-based run's
-    calls it `mb`."""
+    type). Older carries lack the fields added since: a format-1 carry lacks `ext` (a plain run's
+    has no such field, a model-based run's calls it `mb`), and carries written before the inline
+    evaluation lack `evaluation`; a missing field whose target is None comes back None."""
     fields = getattr(type(target), "_fields", ())
-    if "ext" not in fields or stored is None or "ext" in stored:
+    missing = [k for k in fields if stored is not None and k not in stored]
+    if not missing:
         return target, lambda state: state
     as_dict = target._asdict()
-    ext = as_dict.pop("ext")
-    legacy = "mb" if "mb" in stored else None
-    if legacy is not None:
-        as_dict[legacy] = ext
+    names = {k: k for k in fields}
+    if "ext" in missing:
+        ext = as_dict.pop("ext")
+        if "mb" in stored:
+            as_dict["mb"], names["ext"] = ext, "mb"
+    for k in missing:
+        if k != "ext" and as_dict[k] is None:
+            del as_dict[k]
 
     def rebuild(state: dict) -> Any:
-        values = {k: state[k] for k in fields if k != "ext"}
-        return type(target)(**values, ext=state[legacy] if legacy is not None else None)
+        return type(target)(**{k: state.get(names[k]) for k in fields})
 
     return as_dict, rebuild

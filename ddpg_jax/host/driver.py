@@ -231,6 +231,22 @@ def run_sharding(width: int):
     return NamedSharding(Mesh(np.array(devices), (RUN_AXIS,)), PartitionSpec(RUN_AXIS))
 
 
+def _evaluation_of(m: dict[str, Any], env_steps: int, num_envs: int) -> tuple[bool, int]:
+    """(whether this chunk's metrics `m` hold an evaluation, the env step of the policy it
+    evaluated). An inline evaluation (`ddpg_jax.inline_eval`) is there only in the chunk it ended
+    in (`eval/fresh`), of the actor at `eval/iteration` (logged as `eval/step`, in env steps);
+    elsewhere `m` loses its stale eval/* keys (and `eval/fresh` always goes). A separate evaluation is of the policy at the chunk's end."""
+    if "eval/fresh" not in m:
+        return True, env_steps
+    fresh = bool(m.pop("eval/fresh") > 0)
+    if not fresh:
+        for k in [k for k in m if k.startswith("eval/")]:
+            del m[k]
+        return False, env_steps
+    m["eval/step"] = int(m.pop("eval/iteration")) * num_envs
+    return True, m["eval/step"]
+
+
 def drive(
     cfg: Config,
     env: Any,
@@ -338,7 +354,9 @@ def drive(
             jax.block_until_ready(metrics)
             t_eval = time.perf_counter()
             timeline.setdefault("first_chunk", time.time())
-            state, evaluation = evaluate(state, hps)
+            evaluation = {}  # an inline evaluation (evaluate is None) came with the chunk's metrics
+            if evaluate is not None:
+                state, evaluation = evaluate(state, hps)
             metrics = distributed.gather({**metrics, **evaluation})  # every run's, on every process
             timeline.setdefault("first_evaluation", time.time())
             dt = time.perf_counter() - t_chunk
@@ -347,6 +365,7 @@ def drive(
             env_steps = warmup_steps + (c + 1) * env_steps_per_chunk
             for i, (run, logger) in enumerate(zip(runs, loggers, strict=False)):
                 m = to_host({k: v[i] for k, v in metrics.items()})
+                evaluated, eval_step = _evaluation_of(m, env_steps, cfg.num_envs)
                 bad = first_non_finite(m)
                 if bad is not None:
                     where = f" (run seed {run.seed} in {run.out})" if num > 1 else ""
@@ -357,20 +376,22 @@ def drive(
                 wall = time.perf_counter() - t0
                 if logger is not None:
                     logger.write(log_line(m, env_steps, env_steps_per_chunk / dt, wall, logger.last_return))
-                histories[i].append(
-                    {
-                        "step": env_steps,
-                        "return": m["eval/episodic_return"],
-                        "q": m["eval/q_initial"],
-                        "disc": m["eval/discounted_returns"],
-                    }
-                )
+                if evaluated:
+                    histories[i].append(
+                        {
+                            "step": eval_step,
+                            "return": m["eval/episodic_return"],
+                            "q": m["eval/q_initial"],
+                            "disc": m["eval/discounted_returns"],
+                        }
+                    )
             if (c + 1) % cfg.checkpoint_every == 0 or c + 1 == cfg.num_chunks:
                 ckpt.save(env_steps, state, {"chunks_done": c + 1, "histories": histories})
             if bar is not None:
-                returns = [h[-1]["return"] for h in histories]
+                returns = [h[-1]["return"] for h in histories if h]
                 bar.set_postfix(
-                    SPS=f"{num * env_steps_per_chunk / dt:.0f}", eval_return=f"{np.mean(returns):.1f}"
+                    SPS=f"{num * env_steps_per_chunk / dt:.0f}",
+                    eval_return=f"{np.mean(returns):.1f}" if returns else "-",
                 )
                 bar.update(1)
     finally:

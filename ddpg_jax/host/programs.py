@@ -40,7 +40,7 @@ class Programs(NamedTuple):
     init: Any  # (keys [W], hps [W]) -> carry
     warmup: Any  # (carry, hps) -> carry            (carry donated)
     chunk: Any  # (carry, hps) -> (carry, metrics)  (carry donated)
-    evaluate: Any  # (carry, hps) -> (carry, metrics)
+    evaluate: Any  # (carry, hps) -> (carry, metrics); None with cfg.eval_inline (inside the chunk)
     abstract: Any  # the carry's ShapeDtypeStructs, [W, ...]
     seconds: float  # loading or tracing, and compiling, all four
     loaded: tuple[str, ...]  # the names that came from the program cache
@@ -58,8 +58,9 @@ def build(
 ) -> Programs:
     """The four programs for `keys` [W] and `hps` [W] (already placed on their devices)."""
     t0 = time.perf_counter()
+    names = NAMES[:3] if cfg.eval_inline else NAMES  # an inline evaluation needs no program of its own
     if sharding is not None:
-        return _sharded(trainer, keys, hps, sharding, t0)
+        return _sharded(trainer, names, keys, hps, sharding, t0)
     origin = task.origin(env)
     keyed = {}
     if cache.enabled and origin is not None:
@@ -70,7 +71,7 @@ def build(
             "spec": describe(env.spec),
             "inputs": describe((keys, hps)),
         }
-        keyed = {name: program_key(name, parts) for name in NAMES}
+        keyed = {name: program_key(name, parts) for name in names}
     elif cache.enabled:
         say(f"{cfg.env}: program cache off for this run: its task is not from the registry")
     exported: dict[str, tuple[Any, Any, Any]] = {}
@@ -81,13 +82,13 @@ def build(
             exported[name] = entry
             say(f"{cfg.env}: {name} loaded from the program cache ({time.perf_counter() - t:.1f} s)")
     loaded = tuple(exported)
-    traced = [name for name in NAMES if name not in exported]
+    traced = [name for name in names if name not in exported]
     if traced:
         say(f"{cfg.env}: tracing {', '.join(traced)} for {keys.shape[0]} run(s) × {cfg.num_envs} env(s) …")
     t = time.perf_counter()
     xla = XLACacheEvents()
-    with _Compiler(len(NAMES)) as compiler:
-        for name in NAMES:  # init first: its outputs are the carry's shapes
+    with _Compiler(len(names)) as compiler:
+        for name in names:  # init first: its outputs are the carry's shapes
             abstract = _abstract(exported["init"]) if name != "init" else None
             if name not in exported:
                 with _gc_paused():
@@ -103,9 +104,10 @@ def build(
         compiled = compiler.results()
     now = time.perf_counter()
     say(
-        f"{cfg.env}: compiled {', '.join(NAMES)} in {now - t:.1f} s, {now - waited:.1f} s of it after "
+        f"{cfg.env}: compiled {', '.join(names)} in {now - t:.1f} s, {now - waited:.1f} s of it after "
         f"tracing, on {jax.devices()[0].device_kind} (XLA's persistent cache: {xla.close()})"
     )
+    compiled += [None] * (len(NAMES) - len(names))
     return Programs(*compiled, abstract=_abstract(exported["init"]), seconds=now - t0, loaded=loaded)
 
 
@@ -207,16 +209,16 @@ class _Tree:
         return call
 
 
-def _sharded(trainer: Trainer, keys, hps, sharding, t0: float) -> Programs:
-    """Several devices: the four programs jitted with the run axis sharded (no export, no cache)."""
+def _sharded(trainer: Trainer, names, keys, hps, sharding, t0: float) -> Programs:
+    """Several devices: the programs jitted with the run axis sharded (no export, no cache)."""
     jit = functools.partial(jax.jit, out_shardings=sharding)
     abstract = jax.eval_shape(jax.vmap(trainer.init), keys, hps)
-    with _Compiler(len(NAMES)) as compiler:  # each traced, then compiled while the next is traced
-        for name in NAMES:
+    with _Compiler(len(names)) as compiler:  # each traced, then compiled while the next is traced
+        for name in names:
             fn = jit(_function(name, trainer), donate_argnums=0 if name in DONATED else ())
             compiler.submit(fn.lower(*((keys, hps) if name == "init" else (abstract, hps))))
-        compiled = compiler.results()
-    say(f"compiled {', '.join(NAMES)} for {keys.shape[0]} runs sharded over {len(jax.devices())} devices")
+        compiled = compiler.results() + [None] * (len(NAMES) - len(names))
+    say(f"compiled {', '.join(names)} for {keys.shape[0]} runs sharded over {len(jax.devices())} devices")
     return Programs(*compiled, abstract=abstract, seconds=time.perf_counter() - t0, loaded=())
 
 

@@ -191,12 +191,14 @@ def read_metrics(run_dir: Path) -> list[dict[str, Any]]:
 
 def read_curve(run_dir: Path, key: str = "eval/episodic_return") -> tuple[np.ndarray, np.ndarray]:
     """(steps [N] int64, values [N]) of one metric, finite values only; the last line wins if a
-    resumed run logged a step twice."""
+    resumed run logged a step twice. An inline evaluation's eval/* values are placed at the step of
+    the policy they evaluated (`eval/step`), not at the chunk that logged them."""
     by_step: dict[int, float] = {}
     for line in read_metrics(run_dir):
         value = line.get(key)
-        if isinstance(value, int | float) and "step" in line and np.isfinite(value):
-            by_step[int(line["step"])] = float(value)
+        step = line.get("eval/step", line.get("step")) if key.startswith("eval/") else line.get("step")
+        if isinstance(value, int | float) and step is not None and np.isfinite(value):
+            by_step[int(step)] = float(value)
     steps = np.array(sorted(by_step), dtype=np.int64)
     return steps, np.array([by_step[s] for s in steps.tolist()], dtype=np.float64)
 
