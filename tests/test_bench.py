@@ -202,6 +202,15 @@ def test_recipe_tiny_rows_per_candidate_and_seed(tmp_path, probe_env, capsys):
     positive(r, "compile_s", "median_train_s_to_score", "median_env_steps_to_score", "env_steps_per_s")
     assert all(p["later_median_over_threshold"] is not None for p in r["per_seed"])  # --after 1
     assert capsys.readouterr().out.count("  n3: ") >= 2  # the first at the score and one after
+    # The evaluation inside the chunk, placed at its snapshot's env step: episode_length 50 > the
+    # chunk's 32 iterations, so one group; its first round (iterations 0-49 of learning) began
+    # at no reset and is not reported; the next began after 16 warm-up + 50 iterations of 4 envs.
+    assert (
+        recipe.main([*argv, "--candidate", "inline=eval_inline=true", "--json", str(tmp_path / "i.json")])
+        == 0
+    )
+    _, (r,) = rows_of(tmp_path / "i.json")
+    assert r["reached"] == "2/2" and [p["env_steps_to_score"] for p in r["per_seed"]] == [264, 264]
 
 
 FAKE_TRAIN = """

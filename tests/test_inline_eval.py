@@ -35,7 +35,9 @@ def small(**kw) -> tuple[Config, HParams]:
         episode_length=LENGTH,
         **kw,
     )
-    hp = HParams(actor_lr=1e-3, critic_lr=1e-3, critic_weight_decay=0.0, gamma=GAMMA, tau=0.05, noise_sigma=0.3)
+    hp = HParams(
+        actor_lr=1e-3, critic_lr=1e-3, critic_weight_decay=0.0, gamma=GAMMA, tau=0.05, noise_sigma=0.3
+    )
     return cfg, hp.as_arrays()
 
 

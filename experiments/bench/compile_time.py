@@ -247,7 +247,7 @@ def time_to_score(label: str, argv: list[str], out: Path, cache: Path, launcher,
         "device": summary["device"],
         "threshold": threshold,
         "reached": hit is not None,
-        "env_steps_to_score": hit["step"] if hit else None,
+        "env_steps_to_score": hit.get("eval/step", hit["step"]) if hit else None,  # the policy's step
         "wall_to_score_s": hit["charts/wall_seconds"] if hit else None,
         "compile_s": float(summary["compile_seconds"]),
         "train_s": float(summary["train_seconds"]),  # chunks and evaluations

@@ -115,14 +115,19 @@ def time_to_score(task: str, threshold: float, overrides: dict, out: Path, seed:
         **overrides,
         "reached": hit is not None,
         "wall_s_to_score": hit["charts/wall_seconds"] if hit else None,
-        "env_steps_to_score": hit["step"] if hit else None,
+        "env_steps_to_score": hit.get("eval/step", hit["step"]) if hit else None,  # the policy's step
         "final_return": result.summary["final_eval_return"],
         "best_return": result.summary["best_eval_return"],
         "compile_s": result.summary["compile_seconds"],
         "total_s": total,
         "curve": [
-            (x["step"], round(x["charts/wall_seconds"], 1), round(x["eval/episodic_return"], 1))
+            (
+                x.get("eval/step", x["step"]),
+                round(x["charts/wall_seconds"], 1),
+                round(x["eval/episodic_return"], 1),
+            )
             for x in lines
+            if "eval/episodic_return" in x  # an inline evaluation is logged only in the chunk it ends in
         ],
     }
 

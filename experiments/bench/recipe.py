@@ -57,7 +57,9 @@ def run_candidate(env_name, algo, name, sets, seeds, threshold, max_steps, max_s
     state = jax.eval_shape(jax.vmap(trainer.init, in_axes=(0, None)), keys, hp)
     warmup = jax.jit(jax.vmap(trainer.warmup, in_axes=(0, None))).lower(state, hp).compile()
     chunk = jax.jit(jax.vmap(trainer.chunk, in_axes=(0, None))).lower(state, hp).compile()
-    evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None))).lower(state, hp).compile()
+    evaluate = None  # an inline evaluation comes with the chunk's metrics (ddpg_jax.inline_eval)
+    if not cfg.eval_inline:
+        evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None))).lower(state, hp).compile()
     compile_s = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -68,13 +70,21 @@ def run_candidate(env_name, algo, name, sets, seeds, threshold, max_steps, max_s
     walls, at = [], []
     first = [None] * seeds
     while True:
-        state, _ = chunk(state, hp)
-        state, ev = evaluate(state, hp)
+        state, ev = chunk(state, hp)
+        if evaluate is not None:
+            state, ev = evaluate(state, hp)
         ret = np.asarray(ev["eval/episodic_return"])  # blocks: [seeds]
         steps += steps_per_chunk
+        if evaluate is None and not np.asarray(ev["eval/fresh"]).any():
+            if steps >= max_steps or time.perf_counter() - t >= max_seconds:
+                break
+            continue  # no inline evaluation ended in this chunk
         evals.append(ret)
-        walls.append(time.perf_counter() - t)
-        at.append(steps)
+        walls.append(time.perf_counter() - t)  # when the evaluation was known
+        # the env step of the policy evaluated: the chunk's end, or an inline one's snapshot
+        at.append(
+            steps if evaluate is not None else int(np.asarray(ev["eval/iteration"]).flat[0]) * cfg.num_envs
+        )
         returns = np.round(ret, 1).tolist()
         print(f"  {name}: {steps} env steps, {walls[-1]:.1f} s, returns {returns}", flush=True)
         for s in range(seeds):
@@ -83,7 +93,7 @@ def run_candidate(env_name, algo, name, sets, seeds, threshold, max_steps, max_s
         done = all(f is not None and len(evals) - 1 - f >= after for f in first)
         if done or steps >= max_steps or walls[-1] >= max_seconds:
             break
-    evals_arr = np.stack(evals)  # [chunks, seeds]
+    evals_arr = np.stack(evals) if evals else np.full((1, seeds), -np.inf)  # [evaluations, seeds]
     per_seed = []
     for s in range(seeds):
         t = time_to_score(evals_arr[:, s], threshold)  # the first hit is first[s]
