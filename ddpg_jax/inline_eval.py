@@ -139,7 +139,7 @@ def record(
     }
     last = jax.tree.map(lambda n, o: jnp.where(jnp.any(reporting), n, o), new, ev.last)
     # Rounds that end start again: the new episodes' first observations, the actor as it is now.
-    network, variables = agent.actor(agent_state)
+    _, variables = agent.actor(agent_state)
     q_now = agent.value(agent_state, stepped.obs).reshape(g, v)
     on = ending[:, None]
     return InlineEval(

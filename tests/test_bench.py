@@ -24,7 +24,7 @@ sys.path.insert(0, str(ROOT))  # `experiments` is a top-level package of the rep
 from probes import Probe  # noqa: E402
 
 import ddpg_jax.host.driver  # noqa: E402
-from experiments.bench import compile_time, isolate, kernel, memory, peers, recipe, rollout  # noqa: E402
+from experiments.bench import compile_time, envload, isolate, kernel, memory, peers, recipe, rollout  # noqa: E402
 from experiments.bench import run as bench_run  # noqa: E402
 
 TESTS = Path(__file__).parent
@@ -187,6 +187,15 @@ def test_rollout_ceiling_times_bare_mjx_steps_beside_the_env(tmp_path):
     assert (env_row["figure"], bare["figure"]) == ("rollout", "rollout_ceiling")
     assert (bare["envs"], bare["steps"]) == (2, 5) and len(bare["run_s"]) == 1
     positive(bare, "compile_s", "env_steps_per_s")
+
+
+def test_envload_profiles_a_tasks_load(capsys):
+    # a task another test may have loaded (the registry caches it per process): then 0 compiles
+    assert envload.main(["--env", "pendulum_swingup", "--top", "3"]) == 0
+    out = capsys.readouterr().out
+    first = out.splitlines()[0]
+    assert first.startswith("pendulum_swingup: backend ") and " compiles (" in first
+    assert out.count("ncalls") == 2  # cProfile's table, by cumulative and by own time
 
 
 def test_recipe_tiny_rows_per_candidate_and_seed(tmp_path, probe_env, capsys):

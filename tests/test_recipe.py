@@ -203,6 +203,9 @@ def test_resume_equals_the_uninterrupted_run_with_every_piece_on(tmp_path):
         return [{k: v for k, v in x.items() if k not in ("charts/SPS", "charts/wall_seconds")} for x in lines]
 
     full = go("full", full_cfg)
+    # evaluated inside the chunk: rounds of 2 steps, the last to end before the chunk's end reported
+    # (snapshot 2 iterations of 8 envs before it), in every chunk
+    assert [x["step"] - x["eval/step"] for x in full] == [16] * len(full)
     assert len(go("part", part_cfg)) == 3
     assert go("part", full_cfg, resume=True) == full  # every metric bitwise (JSON floats round-trip)
     # the exported policy carries the normalisation, and load_policy applies it

@@ -37,9 +37,12 @@ def main(argv=None) -> int:
     profile.enable()
     import envs
 
-    env = envs.make(args.env)
-    jax.block_until_ready(jax.tree.leaves(getattr(env, "__dict__", {})))
-    profile.disable()
+    try:
+        env = envs.make(args.env)
+        jax.block_until_ready(jax.tree.leaves(getattr(env, "__dict__", {})))
+    finally:
+        profile.disable()
+        jax.monitoring.unregister_event_duration_listener(listen)
     t2 = time.perf_counter()
     print(
         f"{args.env}: backend {t1 - t0:.2f} s, load {t2 - t1:.2f} s, "
@@ -48,7 +51,10 @@ def main(argv=None) -> int:
     for key in ("cumulative", "tottime"):
         text = io.StringIO()
         pstats.Stats(profile, stream=text).sort_stats(key).print_stats(args.top)
-        print("\n".join(line[:160] for line in text.getvalue().splitlines()[6:]))
+        lines = text.getvalue().splitlines()
+        header = next(i for i, line in enumerate(lines) if "ncalls" in line)
+        print(f"by {key}:")
+        print("\n".join(line[:160] for line in lines[header:] if line.strip()))
     return 0
 
 
