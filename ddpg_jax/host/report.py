@@ -108,8 +108,13 @@ def load_run(path: str | Path) -> Run:
     hp = {**HParams()._asdict(), **data.get("hparams", {})}
     summary = rundir.read_summary(path) or {}
     steps, returns = rundir.read_curve(path)
-    wall_steps, wall = rundir.read_curve(path, "charts/wall_seconds")
-    walls = dict(zip(wall_steps.tolist(), wall.tolist(), strict=True))
+    # when each evaluation was known: the wall time of the line that logged it (an inline
+    # evaluation's line comes after the step of the policy it evaluated, `eval/step`)
+    walls = {
+        int(line.get("eval/step", line["step"])): line["charts/wall_seconds"]
+        for line in rundir.read_metrics(path)
+        if "eval/episodic_return" in line and "step" in line and "charts/wall_seconds" in line
+    }
     final, best = _finite(summary.get("final_eval_return")), _finite(summary.get("best_eval_return"))
     if final is None and returns.size:
         final = float(returns[-1])
