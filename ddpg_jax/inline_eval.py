@@ -11,18 +11,20 @@ iterations
 
     clock ≡ (g + 1)·S − 1  (mod L),    S = L // G,    G = max(1, L // steps_per_chunk),
 
+where clock counts the loop's iterations from the first learning one (the warm-up's are negative),
+
 so a round ends every S ≥ steps_per_chunk iterations, in turn: each chunk reports at most one. Where
 a round ends, the group's envs are made to truncate (their `t` set to L − 1 before the step), so an
 env whose episode terminated early starts the next round from a reset like the others; the
 snapshot becomes the actor after that iteration's updates, and Q(s₀, μ(s₀)) is read at the new
-episodes' first observations. Each group's first round began at the first learning iteration, not
-at a reset: it is not reported. A reported evaluation says at which iteration its snapshot was
-taken (`eval/iteration`): it is the evaluation of the policy of that iteration, known S to L
-iterations later, and exactly what `evaluate_policy` returns for that actor from those resets.
+episodes' first observations. Each group's first round is not reported (the eval envs' reset at
+init is no round's start). A reported evaluation says at which iteration its snapshot was taken
+(`eval/iteration`): it is the evaluation of the policy of that iteration, known one round later,
+and exactly what `evaluate_policy` returns for that actor from those resets.
 
-The eval envs are stepped during the warm-up too (with μ of the initial actor, nothing recorded),
-so that warm-up and chunk step one batch shape and share the step's trace; the evaluation program
-is not built at all.
+The warm-up runs the schedule too, so that rounds are under way when learning begins (the first
+may be of the warm-up's policy) and warm-up and chunk step one batch shape, sharing the step's
+trace; the evaluation program is not built at all.
 """
 
 from __future__ import annotations
@@ -74,8 +76,9 @@ class Schedule(NamedTuple):
         return jnp.mod(clock - ends, self.length)
 
 
-def init(schedule: Schedule, agent: Agent, agent_state: Any, env_states: Any) -> InlineEval:
-    """The evaluation's state: `env_states` [G·V] freshly reset, every snapshot the initial actor."""
+def init(schedule: Schedule, agent: Agent, agent_state: Any, env_states: Any, warmup: int) -> InlineEval:
+    """The evaluation's state: `env_states` [G·V] freshly reset, every snapshot the initial actor,
+    the clock at -`warmup` (the warm-up's iterations)."""
     _, variables = agent.actor(agent_state)
     g, v = schedule.groups, schedule.episodes
     zeros = jnp.zeros((g, v), jnp.float32)
@@ -95,30 +98,28 @@ def init(schedule: Schedule, agent: Agent, agent_state: Any, env_states: Any) ->
         q0=zeros,
         valid=jnp.zeros((g,), bool),
         began=jnp.zeros((g,), jnp.int32),
-        clock=jnp.zeros((), jnp.int32),
+        clock=jnp.full((), -warmup, jnp.int32),
         last=last,
         reported=jnp.zeros((), jnp.int32),
     )
 
 
-def act(schedule: Schedule, agent: Agent, agent_state: Any, ev: InlineEval, *, learning: bool):
-    """(eval env states to step [G·V], their actions [G·V, A]): each group's μ of its snapshot; while
-    learning, the envs of a group whose round ends at this step are made to truncate."""
+def act(schedule: Schedule, agent: Agent, agent_state: Any, ev: InlineEval):
+    """(eval env states to step [G·V], their actions [G·V, A]): each group's μ of its snapshot; the
+    envs of a group whose round ends at this step are made to truncate."""
     network, _ = agent.actor(agent_state)  # the actor's module: static
     g, v = schedule.groups, schedule.episodes
     obs = ev.envs.obs.reshape(g, v, -1)
     actions = jax.vmap(network.apply)(ev.actor, obs).reshape(g * v, -1)
-    envs = ev.envs
-    if learning:
-        ending = jnp.repeat(schedule.phase(ev.clock) == schedule.length - 1, v)
-        envs = envs._replace(t=jnp.where(ending, schedule.length - 1, envs.t).astype(envs.t.dtype))
+    ending = jnp.repeat(schedule.phase(ev.clock) == schedule.length - 1, v)
+    envs = ev.envs._replace(t=jnp.where(ending, schedule.length - 1, ev.envs.t).astype(ev.envs.t.dtype))
     return envs, actions
 
 
 def record(
     schedule: Schedule, agent: Agent, ev: InlineEval, stepped: Any, agent_state: Any, iteration, gamma
 ) -> InlineEval:
-    """`ev` after its envs took one learning step (`stepped` [G·V]) and the agent's updates left
+    """`ev` after its envs took one step (`stepped` [G·V]) and the agent's updates (if any) left
     `agent_state`; `iteration` is TrainState.iteration after the step (the next step's index)."""
     g, v, length = schedule.groups, schedule.episodes, schedule.length
     phase = schedule.phase(ev.clock)  # [G]

@@ -161,7 +161,8 @@ def make_train(
         if plugin is not None:
             state = state._replace(ext=plugin.init(jax.random.fold_in(key, PLUGIN_STREAM), hp))
         if schedule is not None:
-            state = state._replace(evaluation=inline_eval.init(schedule, agent, agent_state, eval_states))
+            evaluation = inline_eval.init(schedule, agent, agent_state, eval_states, cfg.warmup_iterations)
+            state = state._replace(evaluation=evaluation)
         return state
 
     def observe(state: TrainState) -> TrainState:
@@ -170,22 +171,20 @@ def make_train(
             return state
         return state._replace(agent=agent.observe(state.agent, state.env.obs))
 
-    def step(state: TrainState, action: jax.Array, *, learning: bool) -> tuple[Any, Any]:
+    def step(state: TrainState, action: jax.Array) -> tuple[Any, Any]:
         """(training envs stepped with `action` [E, A], inline eval envs stepped or None): one
         batched step of both, the eval envs acting with their snapshots' μ (`inline_eval.act`)."""
         if state.evaluation is None:
             return step_envs(state.env, action), None
-        eval_states, eval_actions = inline_eval.act(
-            schedule, agent, state.agent, state.evaluation, learning=learning
-        )
+        eval_states, eval_actions = inline_eval.act(schedule, agent, state.agent, state.evaluation)
         both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), state.env, eval_states)
         return _split(step_envs(both, jnp.concatenate([action, eval_actions])), num_envs)
 
-    def collect(state: TrainState, action: jax.Array, noise_state: Any, key: jax.Array, *, learning: bool):
+    def collect(state: TrainState, action: jax.Array, noise_state: Any, key: jax.Array):
         """Step all envs with `action` [E, A], insert into replay, track finished episodes; `key`
         draws the scales of the ended episodes' next noise (per-env scales only). Returns the new
         state, the step's counters and the inline eval envs stepped (None without)."""
-        env_state, eval_stepped = step(state, action, learning=learning)
+        env_state, eval_stepped = step(state, action)
         batch, stats, episode_return = _record_step(state.env.obs, action, env_state, state.episode_return)
         done = env_state.terminated | env_state.truncated
         state = state._replace(
@@ -196,6 +195,15 @@ def make_train(
             episode_return=episode_return,
         )
         return state, stats, eval_stepped
+
+    def record(state: TrainState, eval_stepped: Any, hp: HParams) -> TrainState:
+        """The inline evaluation after its envs' step (`eval_stepped`, None without one)."""
+        if eval_stepped is None:
+            return state
+        evaluation = inline_eval.record(
+            schedule, agent, state.evaluation, eval_stepped, state.agent, state.iteration, hp.gamma
+        )
+        return state._replace(evaluation=evaluation)
 
     def extend(before, action, after, key, hp, *, learning: bool) -> tuple[TrainState, Metrics]:
         """The plug-in's observe and update hooks on the step from `before` to `after`."""
@@ -211,14 +219,10 @@ def make_train(
             key, act_key, *ext_key = jax.random.split(state.key, 2 + extra)
             action = jax.random.uniform(act_key, (num_envs, act_dim), minval=-1.0, maxval=1.0)
             state = observe(state)
-            after, _, eval_stepped = collect(
-                state._replace(key=key), action, state.noise, act_key, learning=False
-            )
+            after, _, eval_stepped = collect(state._replace(key=key), action, state.noise, act_key)
             if plugin is not None:
                 after, _ = extend(state, action, after, ext_key[0], hp, learning=False)
-            if eval_stepped is not None:  # stepped for the shared trace; nothing recorded yet
-                after = after._replace(evaluation=after.evaluation._replace(envs=eval_stepped))
-            return after, None
+            return record(after, eval_stepped, hp), None
 
         state, _ = jax.lax.scan(one, state, None, length=cfg.warmup_iterations)
         return state
@@ -233,9 +237,7 @@ def make_train(
         if plugin is not None:
             act_key, ext_key = jax.random.split(ext_key[0])
             action, ext_stats = plugin.act(state, action, act_key, hp)
-        after, stats, eval_stepped = collect(
-            state._replace(key=key), action, noise_state, noise_key, learning=True
-        )
+        after, stats, eval_stepped = collect(state._replace(key=key), action, noise_state, noise_key)
         if plugin is not None:
             after, more = extend(state, action, after, ext_key, hp, learning=True)
             ext_stats = {**ext_stats, **more}
@@ -250,12 +252,7 @@ def make_train(
             )
             after = after._replace(agent=agent_state)
             stats = {**stats, **metrics}
-        if eval_stepped is not None:
-            evaluation = inline_eval.record(
-                schedule, agent, after.evaluation, eval_stepped, after.agent, after.iteration, hp.gamma
-            )
-            after = after._replace(evaluation=evaluation)
-        return after, (stats, ext_stats)
+        return record(after, eval_stepped, hp), (stats, ext_stats)
 
     def chunk(state: TrainState, hp: HParams) -> tuple[TrainState, Metrics]:
         reported = None if state.evaluation is None else state.evaluation.reported

@@ -212,14 +212,15 @@ def test_recipe_tiny_rows_per_candidate_and_seed(tmp_path, probe_env, capsys):
     assert all(p["later_median_over_threshold"] is not None for p in r["per_seed"])  # --after 1
     assert capsys.readouterr().out.count("  n3: ") >= 2  # the first at the score and one after
     # The evaluation inside the chunk, placed at its snapshot's env step: episode_length 50 > the
-    # chunk's 32 iterations, so one group; its first round (iterations 0-49 of learning) began
-    # at no reset and is not reported; the next began after 16 warm-up + 50 iterations of 4 envs.
+    # chunk's 32 iterations, so one group, its rounds ending at clock ≡ 49 (mod 50) from -16 (the
+    # warm-up's 16 iterations). The round under way at init (to clock -1) began at no reset and is
+    # not reported; the next began at clock 0, the warm-up's end: iteration 16, 64 env steps of 4 envs.
     assert (
         recipe.main([*argv, "--candidate", "inline=eval_inline=true", "--json", str(tmp_path / "i.json")])
         == 0
     )
     _, (r,) = rows_of(tmp_path / "i.json")
-    assert r["reached"] == "2/2" and [p["env_steps_to_score"] for p in r["per_seed"]] == [264, 264]
+    assert r["reached"] == "2/2" and [p["env_steps_to_score"] for p in r["per_seed"]] == [64, 64]
 
 
 FAKE_TRAIN = """

@@ -54,12 +54,14 @@ def test_a_reported_evaluation_is_evaluate_policy_of_its_snapshot():
     env = envs.make("pendulum_swingup", episode_length=LENGTH)
     trainer = make_train(cfg, env)
     init, warmup, chunk = (jax.jit(f) for f in (trainer.init, trainer.warmup, trainer.chunk))
+    # 16 warm-up iterations, so the clock starts at -16; group 0's rounds end at clock ≡ 7 and group
+    # 1's at ≡ 15 (mod 16). The rounds under way at init began at no reset and are not reported.
     state = warmup(init(jax.random.key(0), hp), hp)
-    s1, m1 = chunk(state, hp)  # group 0's first (partial) round ends: not reported
-    s2, m2 = chunk(s1, hp)  # group 1's first (partial) round ends: not reported
-    s3, m3 = chunk(s2, hp)  # group 0's first whole round (from s1) ends: reported
-    assert [float(m["eval/fresh"]) for m in (m1, m2, m3)] == [0.0, 0.0, 1.0]
-    assert int(m3["eval/iteration"]) == int(s1.iteration)
+    s1, m1 = chunk(state, hp)  # group 0's round from clock -8 (iteration 8, in the warm-up) ends
+    s2, m2 = chunk(s1, hp)  # group 1's round from clock 0 (iteration 16: the warm-up's end) ends
+    s3, m3 = chunk(s2, hp)  # group 0's round from clock 8 (iteration 24: the state s1) ends
+    assert [float(m["eval/fresh"]) for m in (m1, m2, m3)] == [1.0, 1.0, 1.0]
+    assert [int(m["eval/iteration"]) for m in (m1, m2, m3)] == [8, 16, 24] and int(s1.iteration) == 24
     # The snapshot is the actor after chunk 1's last update; its episodes start from s1's eval envs.
     agent = trainer.agent
     network, variables = agent.actor(s1.agent)
