@@ -11,7 +11,18 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "ddpg_jax"
 
-CORE = {"types", "config", "networks", "normalizer", "optim", "replay", "flat_replay", "noise", "train"}
+CORE = {
+    "types",
+    "config",
+    "networks",
+    "normalizer",
+    "optim",
+    "replay",
+    "flat_replay",
+    "noise",
+    "inline_eval",
+    "train",
+}
 FACADES = {"ddpg_jax", "ddpg_jax.ilqg", "ddpg_jax.dynamics"}
 
 

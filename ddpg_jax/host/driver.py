@@ -33,6 +33,7 @@ from ddpg_jax.host.checkpoint import Checkpointer, has_checkpoint
 from ddpg_jax.host.logger import (
     Logger,
     NonFiniteError,
+    evaluation_of,
     first_non_finite,
     log_line,
     progress_bar,
@@ -231,23 +232,6 @@ def run_sharding(width: int):
     return NamedSharding(Mesh(np.array(devices), (RUN_AXIS,)), PartitionSpec(RUN_AXIS))
 
 
-def _evaluation_of(m: dict[str, Any], env_steps: int, num_envs: int) -> tuple[bool, int]:
-    """(whether this chunk's metrics `m` hold an evaluation, the env step of the policy it
-    evaluated). An inline evaluation (`ddpg_jax.inline_eval`) is there only in the chunk it ended
-    in (`eval/fresh`), of the actor at `eval/iteration` (logged as `eval/step`, in env steps);
-    elsewhere `m` loses its stale eval/* keys (and `eval/fresh` always goes). A separate
-    evaluation is of the policy at the chunk's end."""
-    if "eval/fresh" not in m:
-        return True, env_steps
-    fresh = bool(m.pop("eval/fresh") > 0)
-    if not fresh:
-        for k in [k for k in m if k.startswith("eval/")]:
-            del m[k]
-        return False, env_steps
-    m["eval/step"] = int(m.pop("eval/iteration")) * num_envs
-    return True, m["eval/step"]
-
-
 def drive(
     cfg: Config,
     env: Any,
@@ -366,7 +350,7 @@ def drive(
             env_steps = warmup_steps + (c + 1) * env_steps_per_chunk
             for i, (run, logger) in enumerate(zip(runs, loggers, strict=False)):
                 m = to_host({k: v[i] for k, v in metrics.items()})
-                evaluated, eval_step = _evaluation_of(m, env_steps, cfg.num_envs)
+                evaluated, eval_step = evaluation_of(m, env_steps, cfg.num_envs)
                 bad = first_non_finite(m)
                 if bad is not None:
                     where = f" (run seed {run.seed} in {run.out})" if num > 1 else ""

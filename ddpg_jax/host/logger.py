@@ -65,6 +65,23 @@ def log_line(
     return line
 
 
+def evaluation_of(m: dict[str, Any], env_steps: int, num_envs: int) -> tuple[bool, int]:
+    """(whether this chunk's metrics `m` hold an evaluation, the env step of the policy it
+    evaluated). An inline evaluation (`ddpg_jax.inline_eval`) is there only in the chunk it ended
+    in (`eval/fresh`), of the actor at `eval/iteration` (logged as `eval/step`, in env steps);
+    elsewhere `m` loses its stale eval/* keys (and `eval/fresh` always goes). A separate
+    evaluation is of the policy at the chunk's end."""
+    if "eval/fresh" not in m:
+        return True, env_steps
+    fresh = bool(m.pop("eval/fresh") > 0)
+    if not fresh:
+        for k in [k for k in m if k.startswith("eval/")]:
+            del m[k]
+        return False, env_steps
+    m["eval/step"] = int(m.pop("eval/iteration")) * num_envs
+    return True, m["eval/step"]
+
+
 class Logger:
     """metrics.jsonl (append, flushed every line) and TensorBoard scalars of one run directory."""
 

@@ -108,8 +108,7 @@ def load_run(path: str | Path) -> Run:
     hp = {**HParams()._asdict(), **data.get("hparams", {})}
     summary = rundir.read_summary(path) or {}
     steps, returns = rundir.read_curve(path)
-    # when each evaluation was known: the wall time of the line that logged it (an inline
-    # evaluation's line comes after the step of the policy it evaluated, `eval/step`)
+    # when each evaluation was known: the wall time of the line that logged it (`eval/step` inline)
     walls = {
         int(line.get("eval/step", line["step"])): line["charts/wall_seconds"]
         for line in rundir.read_metrics(path)
