@@ -189,7 +189,7 @@ def everything(**kw):
     )
 
 
-def test_resume_equals_the_uninterrupted_run_with_every_piece_on(tmp_path):
+def test_resume_equals_the_uninterrupted_run_with_every_piece_on(tmp_path, capsys):
     base = everything(total_steps=1536, eval_every=256, episode_length=2, checkpoint_every=1)
     full_cfg, hp = probe_cfg(**base)
     part_cfg = dataclasses.replace(full_cfg, total_steps=896)
@@ -203,6 +203,8 @@ def test_resume_equals_the_uninterrupted_run_with_every_piece_on(tmp_path):
         return [{k: v for k, v in x.items() if k not in ("charts/SPS", "charts/wall_seconds")} for x in lines]
 
     full = go("full", full_cfg)
+    said = [x for x in capsys.readouterr().err.splitlines() if ": compiled " in x]
+    assert len(said) == 1 and "compiled init, warmup, chunk in " in said[0]  # no evaluation program
     # evaluated inside the chunk: rounds of 2 steps, the last to end before the chunk's end reported
     # (snapshot 2 iterations of 8 envs before it), in every chunk
     assert [x["step"] - x["eval/step"] for x in full] == [16] * len(full)
