@@ -6,21 +6,21 @@ there): `train.evaluate_policy`. Run as a program of its own between two chunks 
 env steps — on the GPU, 1 000 latency-bound steps that cost more than the chunk's training on
 cheetah_run (benchmarks/RESULTS.md, session 20). Inline, the same episodes run inside the training
 loop: G groups of V eval envs are stepped beside the training envs, in the same batched env step,
-each group acting with μ of its own snapshot of the actor. Group g's rounds end at the learning
-iterations
+each group acting with μ of its own snapshot of the actor. Group g's rounds end at the iterations
 
     clock ≡ (g + 1)·S − 1  (mod L),    S = L // G,    G = max(1, L // steps_per_chunk),
 
-where clock counts the loop's iterations from the first learning one (the warm-up's are negative),
-
-so a round ends every S ≥ steps_per_chunk iterations, in turn: each chunk reports at most one. Where
-a round ends, the group's envs are made to truncate (their `t` set to L − 1 before the step), so an
-env whose episode terminated early starts the next round from a reset like the others; the
-snapshot becomes the actor after that iteration's updates, and Q(s₀, μ(s₀)) is read at the new
-episodes' first observations. Each group's first round is not reported (the eval envs' reset at
-init is no round's start). A reported evaluation says at which iteration its snapshot was taken
-(`eval/iteration`): it is the evaluation of the policy of that iteration, known one round later,
-and exactly what `evaluate_policy` returns for that actor from those resets.
+where clock counts the loop's iterations from the first learning one (the warm-up's are negative).
+The groups' rounds end in turn, S iterations apart (S + L − G·S once per L); where L ≥
+steps_per_chunk, S ≥ steps_per_chunk and each chunk reports at most one (with a shorter L, G = 1 and
+a chunk reports the last that ended). Where a round ends, the group's envs are made to truncate
+(their `t` set to L − 1 before the step), so an env whose episode terminated early starts the next
+round from a reset like the others; the snapshot becomes the actor after that iteration's updates,
+and Q(s₀, μ(s₀)) is read at the new episodes' first observations. The rounds under way at init are
+not reported (the eval envs' reset at init is no round's start). A reported evaluation says at which
+iteration its snapshot was taken (`eval/iteration`): it is the evaluation of the policy of that
+iteration, known one round later, and exactly what `evaluate_policy` returns for that actor from
+those resets.
 
 The warm-up runs the schedule too, so that rounds are under way when learning begins (the first
 may be of the warm-up's policy) and warm-up and chunk step one batch shape, sharing the step's
