@@ -139,19 +139,23 @@ def record(
         "eval/iteration": ev.began[which],
     }
     last = jax.tree.map(lambda n, o: jnp.where(jnp.any(reporting), n, o), new, ev.last)
-    # Rounds that end start again: the new episodes' first observations, the actor as it is now.
+    # The round that ends (at most one group's) starts again: its new episodes' first observations,
+    # the actor as it is now. Only that group's snapshot and Q are written (the others keep theirs).
+    starting, any_end = jnp.argmax(ending), jnp.any(ending)
     _, variables = agent.actor(agent_state)
-    q_now = agent.value(agent_state, stepped.obs).reshape(g, v)
+    q_new = agent.value(agent_state, stepped.obs.reshape(g, v, -1)[starting])  # [V]
+
+    def restart(old, new):  # old [G, ...], new [...]: group `starting` becomes `new` if a round ends
+        return old.at[starting].set(jnp.where(any_end, new, old[starting]))
+
     on = ending[:, None]
     return InlineEval(
         envs=stepped,
-        actor=jax.tree.map(
-            lambda s, x: jnp.where(ending.reshape((g,) + (1,) * x.ndim), x[None], s), ev.actor, variables
-        ),
+        actor=jax.tree.map(restart, ev.actor, variables),
         ret=jnp.where(on, 0.0, ret),
         disc=jnp.where(on, 0.0, disc),
         alive=jnp.where(on, 1.0, alive),
-        q0=jnp.where(on, q_now, ev.q0),
+        q0=restart(ev.q0, q_new),
         valid=ev.valid | ending,
         began=jnp.where(ending, iteration, ev.began).astype(jnp.int32),
         clock=ev.clock + 1,
