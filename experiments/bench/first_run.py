@@ -1,0 +1,160 @@
+"""Why a warm start's first program run costs seconds (issue #19): probes over a warm cache.
+
+On an H100 a warm cartpole start spends ~2.5 s in the init program's first execution (the
+timeline's `compiled` → `initialized`), against 0.02 s in a cold run, where the compiler's
+autotuning has already run kernels on the card. Each mode is a fresh `train` process (one chunk)
+over the same cache, filled by a cold run first:
+
+- ``plain``: `train` as a user runs it — the baseline;
+- ``twice``: two runs in one process; the second loads its programs again: a cost paid once per
+  process (the card's libraries) is gone in it, one paid per executable is not;
+- ``ops``: first, small programs (elementwise, dots, a sort, random bits) compiled, then each run
+  twice, both timed (compile excluded): which kind of kernel's first run pays;
+- ``prewarm``: the same small programs run in a background thread from the process start while
+  `train` starts at once: what overlapping them would save.
+
+Each row gives the phases of the start (seconds from the process start, `summary.json`'s
+timeline) and the gaps that matter: ``init_first_run_s`` (compiled → initialized), ``load_s``
+(set_up → compiled), ``start_to_first_chunk_s``. ``--tiny`` runs CPU sizes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from experiments.bench.common import Rows
+from experiments.bench.compile_time import TINY_SETS, train_argv
+
+MODES = ("plain", "twice", "ops", "prewarm")
+MARK = "FIRST_RUN "  # the child's result line
+
+
+def probes() -> list[dict]:
+    """Small programs, each compiled ahead, then its first and second run timed."""
+    import jax
+    import jax.numpy as jnp
+
+    t = time.perf_counter()
+    a = jax.block_until_ready(jnp.ones((256, 256), jnp.float32))
+    rows = [{"probe": "first_array", "first_s": time.perf_counter() - t}]
+    x, w = jnp.ones((256, 5)), jnp.ones((5, 256))
+    progs = {
+        "elementwise": (lambda a: a * 2.0 + 1.0, (a,)),
+        "dot_256": (lambda a, b: a @ b, (a, a)),
+        "dot_thin_tanh": (lambda x, w: jnp.tanh(x @ w), (x, w)),
+        "dot_batched": (lambda a: jnp.einsum("bij,bjk->bik", a[None] + 0 * a[:4, None], a[None]), (a,)),
+        "sort": (lambda a: jnp.sort(a.reshape(-1)), (a,)),
+        "random": (lambda k: jax.random.normal(k, (256, 256)), (jax.random.key(0),)),
+    }
+    for name, (f, args) in progs.items():
+        t = time.perf_counter()
+        compiled = jax.jit(f).lower(*args).compile()
+        compile_s = time.perf_counter() - t
+        times = []
+        for _ in range(2):
+            t = time.perf_counter()
+            jax.block_until_ready(compiled(*args))
+            times.append(time.perf_counter() - t)
+        rows.append({"probe": name, "compile_s": compile_s, "first_s": times[0], "second_s": times[1]})
+    return rows
+
+
+def phases(out: Path, epoch: float) -> dict:
+    """The run's timeline from the process start, and its gaps."""
+    timeline = json.loads((out / "summary.json").read_text())["timeline"]
+    at = {k: round(v - epoch, 3) for k, v in timeline.items()}
+    return {
+        "timeline_s": at,
+        "load_s": round(at["compiled"] - at["set_up"], 3),
+        "init_first_run_s": round(at["initialized"] - at["compiled"], 3),
+        "start_to_first_chunk_s": at.get("first_chunk"),
+    }
+
+
+def child(mode: str, argv: list[str], out: Path, epoch: float) -> dict:
+    """One process: the mode's probes, then `train` (twice for ``twice``)."""
+    from ddpg_jax.host import xla_flags
+
+    xla_flags.configure()  # as `ddpg-jax` does before JAX's first computation (the probes' too)
+    result: dict = {"mode": mode}
+    thread = None
+    if mode == "ops":
+        result["probes"] = probes()
+    elif mode == "prewarm":
+        box: dict = {}
+
+        def work():
+            t = time.time()
+            box["probes"] = probes()
+            box["span_s"] = [round(t - epoch, 3), round(time.time() - epoch, 3)]
+
+        thread = threading.Thread(target=work, daemon=True)
+        thread.start()
+    from ddpg_jax.cli import main as cli
+
+    for i in range(2 if mode == "twice" else 1):
+        t = time.time()
+        code = cli(argv)
+        if code:
+            raise SystemExit(f"train exited {code}")
+        run = phases(out, epoch)
+        if i:  # the second run's phases from its own start
+            run["timeline_s"] = {k: round(v - (t - epoch), 3) for k, v in run["timeline_s"].items()}
+            run["start_to_first_chunk_s"] = run["timeline_s"].get("first_chunk")
+        result[f"run_{i}" if mode == "twice" else "run"] = run
+    if thread is not None:
+        thread.join()
+        result.update(box)
+    return result
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="cartpole_swingup")
+    p.add_argument("--algo", default="ddpg")
+    p.add_argument("--preset", default="fast")
+    p.add_argument("--set", action="append", default=[], help="KEY=VALUE for `train --set`")
+    p.add_argument("--modes", default=",".join(MODES))
+    p.add_argument("--tiny", action="store_true", help="CPU smoke-test sizes")
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--timeout", type=float, default=300.0)
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--child"]:  # the child: --child MODE OUT TRAIN_ARGV...; one JSON line after the mark
+        mode, out, train = argv[1], Path(argv[2]), argv[3:]
+        print(MARK + json.dumps(child(mode, train, out, float(os.environ["FIRST_RUN_EPOCH"]))), flush=True)
+        return 0
+    args = p.parse_args(argv)
+    modes = args.modes.split(",")
+    if bad := sorted(set(modes) - set(MODES)):
+        p.error(f"unknown modes {bad}: choose from {', '.join(MODES)}")
+    sets = (TINY_SETS if args.tiny else []) + args.set
+    if args.tiny and args.env == p.get_default("env"):
+        args.env = "pendulum_swingup"  # the cheapest MJX compile on a CPU
+    work = Path(tempfile.mkdtemp(prefix="ddpg-first-run-"))
+    cache, out = work / "cache", work / "run"
+    emit = Rows(args.json, {"env": args.env, "set": sets, "python": sys.version.split()[0]}).emit
+    train = [*train_argv(args, sets, out), "--total-steps", "1"]
+    for mode in ["cold", *modes]:
+        env = {**os.environ, "DDPG_JAX_CACHE": str(cache), "FIRST_RUN_EPOCH": repr(time.time())}
+        cmd = [sys.executable, "-m", "experiments.bench.first_run", "--child"]
+        cmd += ["plain" if mode == "cold" else mode, str(out), *train]
+        t = time.perf_counter()
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.timeout)
+        wall = time.perf_counter() - t
+        line = next((x for x in proc.stdout.splitlines() if x.startswith(MARK)), None)
+        if proc.returncode != 0 or line is None:
+            raise RuntimeError(f"{mode} exited {proc.returncode}:\n{(proc.stdout + proc.stderr)[-3000:]}")
+        emit({**json.loads(line[len(MARK) :]), "mode": mode, "process_wall_s": round(wall, 3)})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
