@@ -12,6 +12,7 @@ import jax
 import numpy as np
 
 from ddpg_jax.host.rundir import METRICS, TENSORBOARD
+from ddpg_jax.host.tensorboard import EventWriter
 
 
 def say(line: str) -> None:
@@ -88,20 +89,15 @@ class Logger:
     def __init__(self, run_dir: Path, *, tensorboard: bool = True):
         self.last_return: float | None = None  # the last training-episode return written
         self.file = open(Path(run_dir) / METRICS, "a")  # noqa: SIM115 - closed in close()
-        self.writer = None
-        if tensorboard:
-            from tensorboardX import SummaryWriter  # imports protobuf: only for runs that log
-
-            self.writer = SummaryWriter(str(Path(run_dir) / TENSORBOARD))
+        self.writer = EventWriter(Path(run_dir) / TENSORBOARD) if tensorboard else None
 
     def write(self, line: dict[str, Any]) -> None:
         self.last_return = line.get("charts/episodic_return", self.last_return)
         self.file.write(json.dumps(line) + "\n")
         self.file.flush()
         if self.writer is not None:
-            for k, v in line.items():
-                if k != "step" and isinstance(v, float):
-                    self.writer.add_scalar(k, v, line["step"])
+            scalars = {k: v for k, v in line.items() if k != "step" and isinstance(v, float)}
+            self.writer.add_scalars(line["step"], scalars)
 
     def close(self) -> None:
         self.file.close()

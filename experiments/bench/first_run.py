@@ -11,7 +11,10 @@ over the same cache, filled by a cold run first:
 - ``ops``: first, small programs (elementwise, dots, a sort, random bits) compiled, then each run
   twice, both timed (compile excluded): which kind of kernel's first run pays;
 - ``prewarm``: the same small programs run in a background thread from the process start while
-  `train` starts at once: what overlapping them would save.
+  `train` starts at once: what overlapping them would save;
+- ``sample``: the main thread's Python stack sampled every 10 ms; each phase's samples (imports,
+  set-up, loading, compiled → initialized) counted by their innermost frames and by the innermost
+  frame of this repository that led there.
 
 Each row gives the phases of the start (seconds from the process start, `summary.json`'s
 timeline) and the gaps that matter: ``init_first_run_s`` (compiled → initialized), ``load_s``
@@ -33,7 +36,7 @@ from pathlib import Path
 from experiments.bench.common import Rows
 from experiments.bench.compile_time import TINY_SETS, train_argv
 
-MODES = ("plain", "twice", "ops", "prewarm")
+MODES = ("plain", "twice", "ops", "prewarm", "sample")
 MARK = "FIRST_RUN "  # the child's result line
 
 
@@ -67,6 +70,38 @@ def probes() -> list[dict]:
     return rows
 
 
+OURS = ("ddpg_jax", "envs", "experiments")
+
+
+def windows(samples: list, at: dict, top: int = 5) -> dict:
+    """The samples of each phase of the start, counted by their innermost 3 frames and by the
+    innermost frame of this repository's code (where the time is spent, and which of our lines
+    called it)."""
+    edges = [("imports", 0.0, at["drive"]), ("set_up", at["drive"], at["set_up"])]
+    edges += [("load", at["set_up"], at["compiled"]), ("init", at["compiled"], at["initialized"])]
+    out = {}
+    for name, lo, hi in edges:
+        inner: dict = {}
+        ours: dict = {}
+        for t, stack in samples:
+            if lo <= t < hi:
+                k = " < ".join(stack[:3])
+                inner[k] = inner.get(k, 0) + 1
+                mine = next((f for f, _ in stack_files(stack) if any(f"/{o}/" in _ for o in OURS)), "-")
+                ours[mine] = ours.get(mine, 0) + 1
+        out[name] = {
+            "samples": sum(inner.values()),
+            "innermost": sorted(inner.items(), key=lambda kv: -kv[1])[:top],
+            "our_caller": sorted(ours.items(), key=lambda kv: -kv[1])[:top],
+        }
+    return out
+
+
+def stack_files(stack):
+    """(frame, its path) of each `path:function:line` frame."""
+    return [(f.split("/")[-1], f) for f in stack]
+
+
 def phases(out: Path, epoch: float) -> dict:
     """The run's timeline from the process start, and its gaps."""
     timeline = json.loads((out / "summary.json").read_text())["timeline"]
@@ -98,6 +133,25 @@ def child(mode: str, argv: list[str], out: Path, epoch: float) -> dict:
 
         thread = threading.Thread(target=work, daemon=True)
         thread.start()
+    elif mode == "sample":
+        samples: list = []
+        main_id = threading.get_ident()
+
+        def sample():
+            while not box.get("stop"):
+                frame = sys._current_frames().get(main_id)
+                stack = []
+                while frame is not None and len(stack) < 40:
+                    code = frame.f_code
+                    if not code.co_filename.startswith("<frozen"):  # an import's caller, not importlib
+                        stack.append(f"{code.co_filename}:{code.co_name}:{frame.f_lineno}")
+                    frame = frame.f_back
+                samples.append((time.time() - epoch, tuple(stack)))
+                time.sleep(0.01)
+
+        box = {}
+        thread = threading.Thread(target=sample, daemon=True)
+        thread.start()
     from ddpg_jax.cli import main as cli
 
     for i in range(2 if mode == "twice" else 1):
@@ -110,7 +164,11 @@ def child(mode: str, argv: list[str], out: Path, epoch: float) -> dict:
             run["timeline_s"] = {k: round(v - (t - epoch), 3) for k, v in run["timeline_s"].items()}
             run["start_to_first_chunk_s"] = run["timeline_s"].get("first_chunk")
         result[f"run_{i}" if mode == "twice" else "run"] = run
-    if thread is not None:
+    if mode == "sample":
+        box["stop"] = True
+        thread.join()
+        result["stacks"] = windows(samples, result["run"]["timeline_s"])
+    elif thread is not None:
         thread.join()
         result.update(box)
     return result
