@@ -18,6 +18,7 @@ import dataclasses
 import platform
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -260,8 +261,6 @@ def drive(
     devices = len(jax.devices()) if shard else 1
     width = program_width(num, pad_to, devices)
     padded = runs + [runs[-1]] * (width - num)
-    keys = jnp.stack([jax.random.key(r.seed) for r in padded])
-    hps = stack_hparams([r.hp for r in padded])
     sharding = run_sharding(width) if shard else None
 
     def place(tree):
@@ -269,10 +268,22 @@ def drive(
             return tree
         return distributed.put(tree, sharding) if distributed.multi() else jax.device_put(tree, sharding)
 
-    keys, hps = place(keys), place(hps)
+    def inputs():  # the runs' keys [W] and hyperparameters [W], on their devices
+        keys = jnp.stack([jax.random.key(r.seed) for r in padded])
+        return place(keys), place(stack_hparams([r.hp for r in padded]))
+
     cache = ProgramCache(enabled=program_cache)
     timeline["set_up"] = time.time()
-    built = programs.build(trainer, cfg, mb, env, keys, hps, sharding, cache)
+    if sharding is None:
+        # Unsharded programs need only the inputs' shapes: the process's first transfer to the card
+        # (1.2 s on an H100, benchmarks/RESULTS.md) runs while they load or compile.
+        with ThreadPoolExecutor(1) as pool:
+            placed = pool.submit(inputs)
+            built = programs.build(trainer, cfg, mb, env, *jax.eval_shape(inputs), sharding, cache)
+            keys, hps = placed.result()
+    else:
+        keys, hps = inputs()
+        built = programs.build(trainer, cfg, mb, env, keys, hps, sharding, cache)
     timeline["compiled"] = time.time()
     cache.record(str(state_dir))
     init, warmup, chunk, evaluate = built.init, built.warmup, built.chunk, built.evaluate

@@ -143,6 +143,7 @@ PY
       python3 -m ddpg_jax.cli score $OUT/table ;;
     first_run) timeout 300 python3 -m experiments.bench.first_run --json $OUT/first_run_cartpole.json 2>&1 | cut -c1-2500 | tail -6 ;;
     first_run2) timeout 200 python3 -m experiments.bench.first_run --modes plain,sample --json $OUT/first_run2_cartpole.json 2>&1 | cut -c1-3000 | tail -3 ;;
+    first_run3) timeout 150 python3 -m experiments.bench.first_run --modes plain --json $OUT/first_run3_cartpole.json 2>&1 | cut -c1-1500 | tail -2 ;;
     first_run_ch) timeout 240 python3 -m experiments.bench.first_run --env cheetah_run --modes plain,sample --json $OUT/first_run_cheetah.json 2>&1 | cut -c1-3000 | tail -3 ;;
     peers_ch_inline) timeout 330 python3 -m experiments.bench.peers --figures ours_score \
         --ours-set total_steps=${CH_STEPS:-1500000},eval_inline=true --score-tasks CheetahRun:600:${SEED:-0} \
