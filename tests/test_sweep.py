@@ -140,8 +140,10 @@ def test_different_seeds_differ_and_vmapped_seed_matches_solo(tmp_path):
 def test_resume_of_a_carry_stored_at_another_run_width(tmp_path, monkeypatch):
     """A checkpoint written by a program of one run (a GPU run, or one from before CPU programs held
     two runs per device) resumes on the CPU's two-run program: the restored run is padded with a copy
-    of itself. With this config (no layer norm) the two widths give the same bits, so the resumed run
-    equals the uninterrupted one-run program exactly."""
+    of itself. The two widths are different programs (XLA drops an axis of size 1), equal only to
+    float32 rounding in what they reduce: on an AMD EPYC one metric of one chunk (the actor loss, a
+    batch mean) differs by one ulp, where an Intel machine gave the same bits; the carry's own values
+    stay exact (every other metric agrees bit for bit)."""
     import ddpg_jax.host.driver
 
     cfg_full, hp = small_cfg()
@@ -159,7 +161,11 @@ def test_resume_of_a_carry_stored_at_another_run_width(tmp_path, monkeypatch):
     go("part", cfg_part)
     monkeypatch.undo()
     assert program_width(1) == 2
-    assert go("part", cfg_full, resume=True) == full
+    resumed = go("part", cfg_full, resume=True)
+    assert [sorted(x) for x in resumed] == [sorted(x) for x in full] and len(full) == 5
+    for got, want in zip(resumed, full, strict=True):
+        for k in want:
+            np.testing.assert_allclose(got[k], want[k], rtol=2e-7, atol=0, err_msg=f"{k} at {want['step']}")
 
 
 def test_kill_during_saves_leaves_a_loadable_checkpoint(tmp_path):

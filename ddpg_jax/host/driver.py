@@ -173,17 +173,8 @@ def train_run(
     if not resume:
         prepare_dir(out, overwrite=overwrite)
         rundir.write_config(out, cfg, hp, seed, mb=mb, versions=versions(), spec=env.spec)
-    summaries, state = drive(
-        cfg,
-        env,
-        [spec],
-        out,
-        mb=mb,
-        resume=resume,
-        progress=progress,
-        plots=plots,
-        program_cache=program_cache,
-    )
+    kw = dict(mb=mb, resume=resume, progress=progress, plots=plots, program_cache=program_cache)
+    summaries, state = drive(cfg, env, [spec], out, **kw)
     return RunResult(summary=summaries[0], state=state)
 
 
@@ -274,16 +265,13 @@ def drive(
 
     cache = ProgramCache(enabled=program_cache)
     timeline["set_up"] = time.time()
-    if sharding is None:
-        # Unsharded programs need only the inputs' shapes: the process's first transfer to the card
-        # (1.2 s on an H100, benchmarks/RESULTS.md) runs while they load or compile.
-        with ThreadPoolExecutor(1) as pool:
-            placed = pool.submit(inputs)
-            built = programs.build(trainer, cfg, mb, env, *jax.eval_shape(inputs), sharding, cache)
-            keys, hps = placed.result()
-    else:
-        keys, hps = inputs()
-        built = programs.build(trainer, cfg, mb, env, keys, hps, sharding, cache)
+    # Unsharded programs need only the inputs' shapes: the process's first transfer to the card
+    # (1.2 s on an H100, benchmarks/RESULTS.md) runs while they load or compile.
+    with ThreadPoolExecutor(1) as pool:
+        placed = pool.submit(inputs)
+        shapes = jax.eval_shape(inputs) if sharding is None else placed.result()
+        built = programs.build(trainer, cfg, mb, env, *shapes, sharding, cache)
+        keys, hps = placed.result()
     timeline["compiled"] = time.time()
     cache.record(str(state_dir))
     init, warmup, chunk, evaluate = built.init, built.warmup, built.chunk, built.evaluate
