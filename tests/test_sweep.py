@@ -142,8 +142,8 @@ def test_resume_of_a_carry_stored_at_another_run_width(tmp_path, monkeypatch):
     two runs per device) resumes on the CPU's two-run program: the restored run is padded with a copy
     of itself. The two widths are different programs (XLA drops an axis of size 1), equal only to
     float32 rounding in what they reduce: on an AMD EPYC one metric of one chunk (the actor loss, a
-    batch mean) differs by one ulp, where the machine of earlier sessions gave the same bits; the carry's own values
-    stay exact (every other metric agrees bit for bit)."""
+    batch mean) differs by one ulp, where the machine of earlier sessions gave the same bits; the
+    carry's own values stay exact (every other metric agrees bit for bit)."""
     import ddpg_jax.host.driver
 
     cfg_full, hp = small_cfg()
