@@ -406,3 +406,19 @@ def test_planner_bench_rows_and_anchors_match_the_planner(tmp_path, monkeypatch)
     assert row["episodes_per_s"] == pytest.approx(3 / row["run_s"]) and row["compile_s"] > 0
     loaded = score.load_anchors([anchors])["linear"]
     assert loaded["planner"]["mean"] == row["planner_mean"] and loaded["random"]["mean"] == row["random_mean"]
+
+
+def test_first_run_counts_each_phases_samples_by_frame_and_by_our_caller():
+    """`first_run.windows`: samples (seconds, innermost-first frames) split at the timeline's marks."""
+    from experiments.bench import first_run
+
+    at = {"drive": 1.0, "set_up": 2.0, "compiled": 3.0, "initialized": 4.0}
+    jax_f, ours_f = "/s/site-packages/jax/x.py:put:7", "/r/ddpg_jax/host/driver.py:drive:263"
+    tbx = "/s/site-packages/tensorboardX/writer.py:<module>:43"
+    samples = [(0.5, (jax_f, ours_f)), (1.2, (jax_f, ours_f)), (1.9, (jax_f, ours_f))]
+    samples += [(3.1, (tbx, "/r/ddpg_jax/host/logger.py:__init__:93")), (3.5, (tbx,)), (4.0, (jax_f,))]
+    w = first_run.windows(samples, at)
+    assert [w[k]["samples"] for k in ("imports", "set_up", "load", "init")] == [1, 2, 0, 2]
+    assert w["set_up"]["innermost"] == [(f"{jax_f} < {ours_f}", 2)]
+    assert w["set_up"]["our_caller"] == [("driver.py:drive:263", 2)]
+    assert w["init"]["our_caller"] == [("logger.py:__init__:93", 1), ("-", 1)]  # 4.0 is the next phase's

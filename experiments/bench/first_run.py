@@ -87,7 +87,7 @@ def windows(samples: list, at: dict, top: int = 5) -> dict:
             if lo <= t < hi:
                 k = " < ".join(stack[:3])
                 inner[k] = inner.get(k, 0) + 1
-                mine = next((f for f, _ in stack_files(stack) if any(f"/{o}/" in _ for o in OURS)), "-")
+                mine = next((Path(f).name for f in stack if any(f"/{o}/" in f for o in OURS)), "-")
                 ours[mine] = ours.get(mine, 0) + 1
         out[name] = {
             "samples": sum(inner.values()),
@@ -95,11 +95,6 @@ def windows(samples: list, at: dict, top: int = 5) -> dict:
             "our_caller": sorted(ours.items(), key=lambda kv: -kv[1])[:top],
         }
     return out
-
-
-def stack_files(stack):
-    """(frame, its path) of each `path:function:line` frame."""
-    return [(f.split("/")[-1], f) for f in stack]
 
 
 def phases(out: Path, epoch: float) -> dict:
