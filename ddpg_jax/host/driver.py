@@ -266,12 +266,12 @@ def drive(
     cache = ProgramCache(enabled=program_cache)
     timeline["set_up"] = time.time()
     # Unsharded programs need only the inputs' shapes: the process's first transfer to the card
-    # (1.2 s on an H100, benchmarks/RESULTS.md) runs while they load or compile.
+    # (1.2 s on an H100, benchmarks/RESULTS.md) runs in a thread while they load or compile.
     with ThreadPoolExecutor(1) as pool:
-        placed = pool.submit(inputs)
-        shapes = jax.eval_shape(inputs) if sharding is None else placed.result()
+        placed = pool.submit(inputs) if sharding is None else None
+        shapes = jax.eval_shape(inputs) if placed else inputs()  # sharded: placed here, with the peers
         built = programs.build(trainer, cfg, mb, env, *shapes, sharding, cache)
-        keys, hps = placed.result()
+        keys, hps = placed.result() if placed else shapes
     timeline["compiled"] = time.time()
     cache.record(str(state_dir))
     init, warmup, chunk, evaluate = built.init, built.warmup, built.chunk, built.evaluate
