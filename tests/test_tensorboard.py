@@ -46,6 +46,8 @@ def test_event_decodes_with_protobuf():
         ("charts/episodic_return", -3.5),
     ]
     assert event_pb2.Event.FromString(tb.event(0.0, -2)).step == -2  # int64: ten-byte varint
+    big = event_pb2.Event.FromString(tb.event(0.0, 1, scalars={"a": -1e39, "b": float("nan")})).summary
+    assert big.value[0].simple_value == -np.inf and np.isnan(big.value[1].simple_value)  # float32's
     assert (
         event_pb2.Event.FromString(tb.event(0.0, 0, version="brain.Event:2")).file_version == "brain.Event:2"
     )

@@ -17,6 +17,7 @@ a 10 s warm start on the GPU image, where torch is installed (benchmarks/RESULTS
 
 from __future__ import annotations
 
+import math
 import socket
 import struct
 import time
@@ -61,6 +62,13 @@ def _varint(v: int) -> bytes:
     return bytes(out)
 
 
+def _float32(v: float) -> bytes:
+    try:
+        return struct.pack("<f", v)
+    except OverflowError:  # beyond float32's range: ±inf, as a float32 cast gives
+        return struct.pack("<f", math.copysign(math.inf, v))
+
+
 def _bytes_field(field: int, payload: bytes) -> bytes:  # wire type 2: length-delimited
     return _varint(field << 3 | 2) + _varint(len(payload)) + payload
 
@@ -75,7 +83,7 @@ def event(
         out += _bytes_field(3, version.encode())
     if scalars:
         values = b"".join(
-            _bytes_field(1, _bytes_field(1, tag.encode()) + _varint(2 << 3 | 5) + struct.pack("<f", v))
+            _bytes_field(1, _bytes_field(1, tag.encode()) + _varint(2 << 3 | 5) + _float32(v))
             for tag, v in scalars.items()
         )
         out += _bytes_field(5, values)
