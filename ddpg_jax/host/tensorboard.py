@@ -102,12 +102,10 @@ class EventWriter:
         self.file.write(record(event(now, 0, version="brain.Event:2")))
         self.file.flush()
 
-    def add_scalars(self, step: int, scalars: dict[str, float], wall_time: float | None = None) -> None:
-        """One event at `step` holding every `tag: value` of `scalars`."""
+    def add_scalars(self, step: int, scalars: dict[str, float]) -> None:
+        """One event at `step`, stamped now, holding every `tag: value` of `scalars`."""
         if scalars:
-            self.file.write(
-                record(event(time.time() if wall_time is None else wall_time, step, scalars=scalars))
-            )
+            self.file.write(record(event(time.time(), step, scalars=scalars)))
             self.file.flush()
 
     def close(self) -> None:

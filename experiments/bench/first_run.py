@@ -1,9 +1,10 @@
 """Why a warm start's first program run costs seconds (issue #19): probes over a warm cache.
 
-On an H100 a warm cartpole start spends ~2.5 s in the init program's first execution (the
-timeline's `compiled` → `initialized`), against 0.02 s in a cold run, where the compiler's
-autotuning has already run kernels on the card. Each mode is a fresh `train` process (one chunk)
-over the same cache, filled by a cold run first:
+On an H100 a warm cartpole start spent 2.5–3.6 s between the timeline's `compiled` and
+`initialized`, against 0.02 s in a cold run. These modes found why (benchmarks/RESULTS.md, session
+21): not the init program's first run but the `Logger` created before it, whose tensorboardX import
+pulled in torch — which a cold run had already imported with the task. Each mode is a fresh `train`
+process (one chunk) over the same cache, filled by a cold run first:
 
 - ``plain``: `train` as a user runs it — the baseline;
 - ``twice``: two runs in one process; the second loads its programs again: a cost paid once per
@@ -17,7 +18,8 @@ over the same cache, filled by a cold run first:
   frame of this repository that led there.
 
 Each row gives the phases of the start (seconds from the process start, `summary.json`'s
-timeline) and the gaps that matter: ``init_first_run_s`` (compiled → initialized), ``load_s``
+timeline) and the gaps that matter: ``init_first_run_s`` (compiled → initialized: the loggers'
+and checkpointer's creation, then init's first run), ``load_s``
 (set_up → compiled), ``start_to_first_chunk_s``. ``--tiny`` runs CPU sizes.
 """
 
@@ -130,10 +132,10 @@ def child(mode: str, argv: list[str], out: Path, epoch: float) -> dict:
         thread.start()
     elif mode == "sample":
         samples: list = []
-        main_id = threading.get_ident()
+        main_id, stop = threading.get_ident(), threading.Event()
 
         def sample():
-            while not box.get("stop"):
+            while not stop.is_set():
                 frame = sys._current_frames().get(main_id)
                 stack = []
                 while frame is not None and len(stack) < 40:
@@ -144,7 +146,6 @@ def child(mode: str, argv: list[str], out: Path, epoch: float) -> dict:
                 samples.append((time.time() - epoch, tuple(stack)))
                 time.sleep(0.01)
 
-        box = {}
         thread = threading.Thread(target=sample, daemon=True)
         thread.start()
     from ddpg_jax.cli import main as cli
@@ -160,7 +161,7 @@ def child(mode: str, argv: list[str], out: Path, epoch: float) -> dict:
             run["start_to_first_chunk_s"] = run["timeline_s"].get("first_chunk")
         result[f"run_{i}" if mode == "twice" else "run"] = run
     if mode == "sample":
-        box["stop"] = True
+        stop.set()
         thread.join()
         result["stacks"] = windows(samples, result["run"]["timeline_s"])
     elif thread is not None:
