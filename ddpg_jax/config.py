@@ -32,6 +32,9 @@ MODELS = ("tvlg", "nn")
 ILQG_MODELS = ("fitted", "true")
 ILQG_COSTS = ("shaped", "reward")
 EVAL_EPISODES_CPU = 8  # eval_episodes=0 (auto) on the CPU: at most this many (`Config.eval_envs`)
+EVAL_INLINE = ("off", "on", "auto")
+# eval_inline's other spellings of on and off: old config.json files hold bools; `--set eval_inline=true`
+_ON_OFF = dict.fromkeys((True, "true", "yes", "1"), "on") | dict.fromkeys((False, "false", "no", "0"), "off")
 
 
 class ConfigError(ValueError):
@@ -83,11 +86,13 @@ class Config:
     eval_episodes: int = 10
     """Separate evaluation environments, one episode each, per evaluation (0: auto, `eval_envs`: one
     per training env on a GPU, which shares the training step's trace; 8 on the CPU)."""
-    eval_inline: bool = False
-    """Evaluate inside the training chunk (`ddpg_jax.inline_eval`): `eval_envs` episodes per
+    eval_inline: str = "off"
+    """on: evaluate inside the training chunk (`ddpg_jax.inline_eval`): `eval_envs` episodes per
     evaluation step beside the training envs, in staggered groups each acting with a snapshot of
     the actor; each evaluation is logged in the chunk it ends in, with the iteration of its
-    snapshot, and no separate evaluation program is built or run."""
+    snapshot, and no separate evaluation program is built or run. off: a separate evaluation after
+    each chunk. auto: on on an accelerator, off on the CPU (`Config.inline`). True/False and
+    true/false/yes/no/1/0 are read as on/off."""
     checkpoint_every: int = 5
     """Save a checkpoint every this many chunks (and at the end)."""
     keep_checkpoints: int = 3
@@ -122,7 +127,9 @@ class Config:
     """Pixels: the action repeat and the frames stacked per observation (the paper's 3)."""
 
     def __post_init__(self) -> None:
-        _check_choices(self, algo=ALGOS, norm=NORMS, noise=NOISES)
+        spelled = self.eval_inline.lower() if isinstance(self.eval_inline, str) else self.eval_inline
+        object.__setattr__(self, "eval_inline", _ON_OFF.get(spelled, spelled))  # frozen
+        _check_choices(self, algo=ALGOS, norm=NORMS, noise=NOISES, eval_inline=EVAL_INLINE)
 
     # Derived sizes ---------------------------------------------------------------------------
     @property
@@ -147,6 +154,19 @@ class Config:
         if self.eval_episodes:
             return self.eval_episodes
         return min(self.num_envs, EVAL_EPISODES_CPU) if backend == "cpu" else self.num_envs
+
+    def inline(self, backend: str) -> bool:
+        """Whether the evaluation runs inside the chunk on `backend` ("cpu", "gpu", …): `eval_inline`
+        on, or auto on an accelerator — where a separate evaluation's `episode_length` sequential
+        steps cost more than a chunk of training (cheetah_run on an H200: 2.8 s after a 1.2 s chunk)
+        and its program adds to the cold compile; on the CPU each eval episode costs its physics
+        either way and a separate evaluation reports every chunk."""
+        return self.eval_inline == "on" or (self.eval_inline == "auto" and backend != "cpu")
+
+    def resolved(self, backend: str) -> Config:
+        """This config with `eval_inline` auto replaced by what it means on `backend`: what a run
+        directory records, so that a run resumes as it ran on any machine."""
+        return dataclasses.replace(self, eval_inline="on" if self.inline(backend) else "off")
 
     @property
     def image_shape(self) -> tuple[int, ...]:

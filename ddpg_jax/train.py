@@ -8,7 +8,7 @@
     state, metrics = trainer.chunk(state, hp)     # cfg.steps_per_chunk iterations of
                                                   #   act → env.step → replay.add → U × update
     state, evaluation = trainer.evaluate(state, hp)  # deterministic policy on separate eval envs
-                                                  #   (with cfg.eval_inline: inside the chunk,
+                                                  #   (inline, `Config.inline`: inside the chunk,
                                                   #   `ddpg_jax.inline_eval`; no separate program)
     final, history = trainer.train(key, hp)       # all of the above, as one function
 
@@ -56,7 +56,7 @@ class TrainState(NamedTuple):
     iteration: jax.Array  # [] int32, vectorised env steps taken (env steps = iteration · E)
     episode_return: jax.Array  # [E] running undiscounted return of the current episodes
     ext: Any = None  # the plug-in's state; None without one
-    evaluation: Any = None  # inline_eval.InlineEval with cfg.eval_inline; None without
+    evaluation: Any = None  # inline_eval.InlineEval when the evaluation is inline; None without
 
 
 class Plugin(NamedTuple):
@@ -133,7 +133,8 @@ def make_train(
     eval_envs = cfg.eval_envs(jax.default_backend())
     length = episode_length(cfg, env)
     # Inline evaluation: G·V eval envs stepped beside the training envs, in the same batched step.
-    schedule = inline_eval.Schedule.of(eval_envs, length, cfg.steps_per_chunk) if cfg.eval_inline else None
+    inline = cfg.inline(jax.default_backend())
+    schedule = inline_eval.Schedule.of(eval_envs, length, cfg.steps_per_chunk) if inline else None
     # Keys split per iteration: the plug-in's comes last and only when there is one, so the plain
     # loop's streams do not depend on plug-ins existing.
     extra = 0 if plugin is None else 1

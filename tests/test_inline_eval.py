@@ -1,16 +1,22 @@
 """The evaluation inside the chunk (`Config.eval_inline`, `ddpg_jax.inline_eval`): each reported
 evaluation is exactly the episodes `evaluate_policy` runs for its snapshot of the actor, and it does
-not change training."""
+not change training; `eval_inline` on / off / auto and what a run directory records of it."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import envs
 from ddpg_jax import inline_eval
-from ddpg_jax.config import Config, HParams
+from ddpg_jax.config import EVAL_INLINE, Config, ConfigError, HParams
+from ddpg_jax.host import driver, rundir
+from ddpg_jax.host.overrides import apply_overrides
+from ddpg_jax.host.presets import make_preset
 from ddpg_jax.train import make_train
 
 LENGTH = 16  # episode length: two chunks of 8 iterations, so G = 2 groups, a round ending every 8
@@ -103,3 +109,36 @@ def test_inline_evaluation_leaves_training_as_it_was():
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(plain.env.obs, inline.env.obs)
     np.testing.assert_array_equal(jax.random.key_data(plain.key), jax.random.key_data(inline.key))
+
+
+def test_eval_inline_is_on_off_or_auto_and_auto_is_on_off_the_cpu():
+    # bools and their spellings (old config.json files, --set eval_inline=true) read as on/off
+    assert [Config(eval_inline=v).eval_inline for v in (True, False, "true", "0", "ON", "auto")] == [
+        "on",
+        "off",
+        "on",
+        "off",
+        "on",
+        "auto",
+    ]
+    with pytest.raises(ConfigError, match=r"^eval_inline='maybe'; choose one of off, on, auto$"):
+        Config(eval_inline="maybe")
+    table = {v: [Config(eval_inline=v).inline(b) for b in ("cpu", "gpu", "tpu")] for v in EVAL_INLINE}
+    assert table == {"off": [False] * 3, "on": [True] * 3, "auto": [False, True, True]}
+    # what a run directory records: auto resolved, so a run resumes as it ran on any backend
+    auto = Config(eval_inline="auto")
+    assert (auto.resolved("cpu").eval_inline, auto.resolved("gpu").eval_inline) == ("off", "on")
+    assert auto.resolved("gpu") == dataclasses.replace(auto, eval_inline="on")
+    fast, hp = make_preset("fast", "cartpole_swingup", "ddpg")
+    assert fast.eval_inline == "auto"
+    assert apply_overrides(fast, hp, ["eval_inline=true"])[0].eval_inline == "on"
+    assert make_preset("paper", "cartpole_swingup", "ddpg")[0].eval_inline == "off"
+
+
+def test_auto_on_the_cpu_builds_the_separate_programs_and_records_off(tmp_path):
+    cfg, hp = small(eval_inline="auto")
+    cfg = dataclasses.replace(cfg, total_steps=64 + 32)  # the warm-up and one chunk
+    result = driver.train_run(cfg, hp, seed=0, out=tmp_path / "run", progress=False, plots=False)
+    assert rundir.read_config(tmp_path / "run").cfg.eval_inline == "off"
+    assert "eval/episodic_return" in rundir.read_metrics(tmp_path / "run")[-1]  # after the one chunk
+    assert result.state.evaluation is None  # no inline rounds in the carry

@@ -158,6 +158,7 @@ def train_run(
     (`host.program_cache`).
     """
     validate(cfg, hp)
+    cfg = cfg.resolved(jax.default_backend())
     out = Path(out)
     if resume and not has_checkpoint(out):
         raise ConfigError(f"{out} holds no checkpoint to resume from")

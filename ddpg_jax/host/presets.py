@@ -78,6 +78,11 @@ def fast(env: str, algo: str = "ddpg") -> tuple[Config, HParams]:
         # cartpole's cold start on an H100); 8 on the CPU (`Config.eval_envs`).
         eval_every=30_000,
         eval_episodes=0,
+        # Auto: inside the chunk on the GPU, where a separate evaluation cost more than the chunk on
+        # cheetah (2.8 s after 1.2 s) and cheetah's cold compile was 45.8 s with its program, 22.3 s
+        # without (benchmarks/RESULTS.md, sessions 20-21); separate on the CPU, where it is 0.6 %
+        # of training and reports after every chunk.
+        eval_inline="auto",
     )
     # Learning rates 1e-3 and tau 0.01: on the CPU default job (150 K steps, seed 0) these reached
     # 689 where 3e-4 / 0.005 (the setting of the GPU rows in RESULTS.md) peaked at 237.

@@ -40,7 +40,7 @@ class Programs(NamedTuple):
     init: Any  # (keys [W], hps [W]) -> carry
     warmup: Any  # (carry, hps) -> carry            (carry donated)
     chunk: Any  # (carry, hps) -> (carry, metrics)  (carry donated)
-    evaluate: Any  # (carry, hps) -> (carry, metrics); None with cfg.eval_inline (inside the chunk)
+    evaluate: Any  # (carry, hps) -> (carry, metrics); None when the evaluation is inline (`Config.inline`)
     abstract: Any  # the carry's ShapeDtypeStructs, [W, ...]
     seconds: float  # loading or tracing, and compiling, all four
     loaded: tuple[str, ...]  # the names that came from the program cache
@@ -58,7 +58,8 @@ def build(
 ) -> Programs:
     """The four programs for `keys` [W] and `hps` [W] (already placed on their devices)."""
     t0 = time.perf_counter()
-    names = NAMES[:3] if cfg.eval_inline else NAMES  # an inline evaluation needs no program of its own
+    inline = cfg.inline(jax.default_backend())
+    names = NAMES[:3] if inline else NAMES  # an inline evaluation needs no program of its own
     if sharding is not None:
         return _sharded(trainer, names, keys, hps, sharding, t0)
     origin = task.origin(env)

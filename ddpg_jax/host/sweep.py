@@ -59,7 +59,7 @@ def run_sweep(
     plan = []
     for s_point in combos(static):
         cfg_point, mb_point = split_static(s_point)
-        cfg = dataclasses.replace(base_cfg, **cfg_point)
+        cfg = dataclasses.replace(base_cfg, **cfg_point).resolved(jax.default_backend())
         mb = dataclasses.replace(base_mb, **mb_point) if base_mb is not None else None
         if cfg.noise_sigma_range is not None and "noise_sigma" in traced:
             raise ConfigError("--grid noise_sigma has no effect with noise_sigma_max > 0 (per-env σ)")

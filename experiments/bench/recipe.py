@@ -58,7 +58,7 @@ def run_candidate(env_name, algo, name, sets, seeds, threshold, max_steps, max_s
     warmup = jax.jit(jax.vmap(trainer.warmup, in_axes=(0, None))).lower(state, hp).compile()
     chunk = jax.jit(jax.vmap(trainer.chunk, in_axes=(0, None))).lower(state, hp).compile()
     evaluate = None  # an inline evaluation comes with the chunk's metrics (ddpg_jax.inline_eval)
-    if not cfg.eval_inline:
+    if not cfg.inline(jax.default_backend()):
         evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None))).lower(state, hp).compile()
     compile_s = time.perf_counter() - t
 
