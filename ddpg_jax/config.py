@@ -33,6 +33,7 @@ ILQG_MODELS = ("fitted", "true")
 ILQG_COSTS = ("shaped", "reward")
 EVAL_EPISODES_CPU = 8  # eval_episodes=0 (auto) on the CPU: at most this many (`Config.eval_envs`)
 EVAL_INLINE = ("off", "on", "auto")
+INLINE_EVAL_ENVS = 512  # eval_episodes=0 (auto), inline: at most this many eval envs in each step
 # eval_inline's other spellings of on and off: old config.json files hold bools; `--set eval_inline=true`
 _ON_OFF = dict.fromkeys((True, "true", "yes", "1"), "on") | dict.fromkeys((False, "false", "no", "0"), "off")
 
@@ -146,14 +147,17 @@ class Config:
         learn_iters = max(0, math.ceil(self.total_steps / self.num_envs) - self.warmup_iterations)
         return max(1, math.ceil(learn_iters / self.steps_per_chunk))
 
-    def eval_envs(self, backend: str) -> int:
+    def eval_envs(self, backend: str, groups: int = 0) -> int:
         """Episodes (parallel envs) per evaluation on `backend` ("cpu", "gpu", …): `eval_episodes`;
         for 0 (auto) `num_envs` on an accelerator, where 1 000 steps of them cost what 1 000 steps of
         8 do and the evaluation replays the training step's trace, and on the CPU, where every
-        episode costs its physics, at most `EVAL_EPISODES_CPU`."""
+        episode costs its physics, at most `EVAL_EPISODES_CPU`. An inline evaluation of `groups`
+        G > 0 groups steps G of them beside the training envs in every step: auto keeps the G
+        groups within `INLINE_EVAL_ENVS` envs (at least one each)."""
         if self.eval_episodes:
             return self.eval_episodes
-        return min(self.num_envs, EVAL_EPISODES_CPU) if backend == "cpu" else self.num_envs
+        auto = min(self.num_envs, EVAL_EPISODES_CPU) if backend == "cpu" else self.num_envs
+        return max(1, min(auto, INLINE_EVAL_ENVS // groups)) if groups else auto
 
     def inline(self, backend: str) -> bool:
         """Whether the evaluation runs inside the chunk on `backend` ("cpu", "gpu", …): `eval_inline`

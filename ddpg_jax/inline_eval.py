@@ -61,9 +61,14 @@ class Schedule(NamedTuple):
     length: int
     spacing: int
 
+    @staticmethod
+    def groups_of(length: int, steps_per_chunk: int) -> int:
+        """G = max(1, L // steps_per_chunk)."""
+        return max(1, length // steps_per_chunk)
+
     @classmethod
     def of(cls, episodes: int, length: int, steps_per_chunk: int) -> Schedule:
-        groups = max(1, length // steps_per_chunk)
+        groups = cls.groups_of(length, steps_per_chunk)
         return cls(groups, episodes, length, length // groups)
 
     @property

@@ -130,10 +130,12 @@ def make_train(
     )
     noise = make_noise(cfg.noise, act_dim, sigma_range=cfg.noise_sigma_range)
     reset_envs, step_envs = envs.batched(env)  # one flat env axis under the host's run vmap
-    eval_envs = cfg.eval_envs(jax.default_backend())
-    length = episode_length(cfg, env)
+    length, backend = episode_length(cfg, env), jax.default_backend()
     # Inline evaluation: G·V eval envs stepped beside the training envs, in the same batched step.
-    inline = cfg.inline(jax.default_backend())
+    inline = cfg.inline(backend)
+    eval_envs = cfg.eval_envs(
+        backend, inline_eval.Schedule.groups_of(length, cfg.steps_per_chunk) if inline else 0
+    )
     schedule = inline_eval.Schedule.of(eval_envs, length, cfg.steps_per_chunk) if inline else None
     # Keys split per iteration: the plug-in's comes last and only when there is one, so the plain
     # loop's streams do not depend on plug-ins existing.

@@ -127,6 +127,10 @@ def test_eval_episodes_zero_plays_one_episode_per_training_env():
     assert cfg.eval_envs("gpu") == probe_cfg(eval_episodes=0, num_envs=128)[0].eval_envs("cpu") == 8
     assert probe_cfg(eval_episodes=0, num_envs=128)[0].eval_envs("gpu") == 128
     assert probe_cfg()[0].eval_envs("gpu") == probe_cfg()[0].eval_envs("cpu") == 4
+    # inline, G groups in every step: auto keeps G·V within 512 (the fast preset's 4 × 128 is at it)
+    wide = probe_cfg(eval_episodes=0, num_envs=1024)[0]
+    assert [wide.eval_envs("gpu", g) for g in (0, 1, 4, 6, 1000)] == [1024, 512, 128, 85, 1]
+    assert wide.eval_envs("cpu", 6) == 8 and probe_cfg()[0].eval_envs("gpu", 6) == 4  # 4: given
     validate(cfg, hp)
     with pytest.raises(ConfigError, match="eval_episodes=-1"):
         validate(probe_cfg(eval_episodes=-1)[0], hp)
