@@ -93,7 +93,23 @@ def fast(env: str, algo: str = "ddpg") -> tuple[Config, HParams]:
         # hold what the seeds learn, the σ range finds the swing-up in more of them.
         cfg = dataclasses.replace(cfg, n_step=3, noise_sigma_min=0.05, noise_sigma_max=0.4)
         hp = hp._replace(actor_preact_l2=1e-2)
+        cfg = dataclasses.replace(cfg, **FAST_BY_TASK.get(env, {}))
     return cfg, hp
+
+
+FAST_BY_TASK: dict[str, dict] = {
+    # Where the physics is the step's cost, more envs and fewer, larger updates: MJX steps 1 024
+    # cheetahs in about the time of 128 (H200, RESULTS.md session 20), while on cartpole 1 024 envs ×
+    # batch 4 096 reached 800 in 1 of 3 seeds within 2.1 M env steps (the recipe above: 3 of 3 after
+    # 125 K). On an H100, cheetah_run, 2 seeds vmapped (RESULTS.md, session 22): 600 after a median
+    # 39.1 s of training and 1.69 M env steps, against 44.3 s and 4.18 M for 1 024 envs × 4 updates
+    # of 4 096; solo, the 128-env recipe took 103.2 s from the start (32.0 s compiling) to 600.
+    # Measured for DDPG on cheetah_run only.
+    "cheetah_run": dict(
+        num_envs=512, updates_per_step=8, batch_size=2048, eval_every=100_000, total_steps=3_000_000
+    ),
+}
+"""Per-task settings of `fast` for DDPG and TD3, over the recipe above."""
 
 
 def td3(env: str, algo: str = "td3") -> tuple[Config, HParams]:
