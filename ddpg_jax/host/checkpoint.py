@@ -30,7 +30,11 @@ CARRY_FORMAT = 2
 
 
 class Checkpointer:
-    """Save/restore the carry under `run_dir/checkpoints/<step>`; keeps the last `keep`."""
+    """Save/restore the carry under `run_dir/checkpoints/<step>`; keeps the last `keep`.
+
+    `asynchronous`: `save` returns once the arrays are copied to the host (the caller may then
+    donate or overwrite them) and the files are written in the background; the next `save`, `wait`
+    and `close` wait for them. A step is visible only once finalised either way."""
 
     def __init__(self, run_dir: str | Path, keep: int = 3, *, asynchronous: bool = False):
         self.directory = Path(run_dir).resolve() / CHECKPOINTS

@@ -279,7 +279,9 @@ def drive(
     compile_s = built.seconds
     t0 = time.perf_counter() - compile_s
 
-    ckpt = Checkpointer(state_dir, keep=cfg.keep_checkpoints)
+    # Saved asynchronously in one process: `save` returns once the carry is on the host (it may be
+    # donated to the next chunk then), and the files are written while training goes on.
+    ckpt = Checkpointer(state_dir, keep=cfg.keep_checkpoints, asynchronous=not distributed.multi())
     mine = set(distributed.local_runs(sharding, width))  # the runs whose records this process writes
     loggers = [Logger(r.out) if i in mine else None for i, r in enumerate(runs)]
     env_steps_per_chunk = cfg.steps_per_chunk * cfg.num_envs
