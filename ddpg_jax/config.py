@@ -85,8 +85,9 @@ class Config:
     eval_every: int = 10_000
     """Environment steps between evaluations of the deterministic policy; also the chunk length."""
     eval_episodes: int = 10
-    """Separate evaluation environments, one episode each, per evaluation (0: auto, `eval_envs`: one
-    per training env on a GPU, which shares the training step's trace; 8 on the CPU)."""
+    """Evaluation environments, one episode each, per evaluation (0: auto, `eval_envs`: one per
+    training env on a GPU, which shares the training step's trace, an inline evaluation's groups
+    within 512 envs; 8 on the CPU)."""
     eval_inline: str = "off"
     """on: evaluate inside the training chunk (`ddpg_jax.inline_eval`): `eval_envs` episodes per
     evaluation step beside the training envs, in staggered groups each acting with a snapshot of
@@ -167,10 +168,16 @@ class Config:
         either way and a separate evaluation reports every chunk."""
         return self.eval_inline == "on" or (self.eval_inline == "auto" and backend != "cpu")
 
-    def resolved(self, backend: str) -> Config:
-        """This config with `eval_inline` auto replaced by what it means on `backend`: what a run
-        directory records, so that a run resumes as it ran on any machine."""
-        return dataclasses.replace(self, eval_inline="on" if self.inline(backend) else "off")
+    def resolved(self, backend: str, episode_length: int) -> Config:
+        """This config as it runs on `backend` with episodes of `episode_length` steps: `eval_inline`
+        auto replaced by on or off, and an inline evaluation's auto `eval_episodes` by its count
+        (its envs are part of the carry). What a run directory records, so that a run resumes as it
+        ran on any machine; a separate evaluation's auto count stays auto (it is not carried)."""
+        inline = self.inline(backend)
+        episodes = self.eval_episodes
+        if inline and not episodes:
+            episodes = self.eval_envs(backend, inline_groups(episode_length, self.steps_per_chunk))
+        return dataclasses.replace(self, eval_inline="on" if inline else "off", eval_episodes=episodes)
 
     @property
     def image_shape(self) -> tuple[int, ...]:
@@ -281,6 +288,11 @@ class MBConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+def inline_groups(episode_length: int, steps_per_chunk: int) -> int:
+    """G, the staggered groups of an inline evaluation: max(1, L // steps_per_chunk) (`inline_eval`)."""
+    return max(1, episode_length // steps_per_chunk)
 
 
 def _check_choices(obj: Any, **choices: tuple[str, ...]) -> None:

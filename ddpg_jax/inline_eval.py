@@ -34,6 +34,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ddpg_jax.config import inline_groups
 from ddpg_jax.types import Agent, Metrics
 
 
@@ -61,14 +62,9 @@ class Schedule(NamedTuple):
     length: int
     spacing: int
 
-    @staticmethod
-    def groups_of(length: int, steps_per_chunk: int) -> int:
-        """G = max(1, L // steps_per_chunk)."""
-        return max(1, length // steps_per_chunk)
-
     @classmethod
     def of(cls, episodes: int, length: int, steps_per_chunk: int) -> Schedule:
-        groups = cls.groups_of(length, steps_per_chunk)
+        groups = inline_groups(length, steps_per_chunk)
         return cls(groups, episodes, length, length // groups)
 
     @property

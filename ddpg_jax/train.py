@@ -32,7 +32,7 @@ import jax.numpy as jnp
 
 import envs
 from ddpg_jax import agents, inline_eval
-from ddpg_jax.config import Config, HParams
+from ddpg_jax.config import Config, HParams, inline_groups
 from ddpg_jax.noise import NoiseParams, make_noise
 from ddpg_jax.replay import StepBatch, make_replay
 from ddpg_jax.types import Agent, Metrics, Transition
@@ -133,9 +133,7 @@ def make_train(
     length, backend = episode_length(cfg, env), jax.default_backend()
     # Inline evaluation: G·V eval envs stepped beside the training envs, in the same batched step.
     inline = cfg.inline(backend)
-    eval_envs = cfg.eval_envs(
-        backend, inline_eval.Schedule.groups_of(length, cfg.steps_per_chunk) if inline else 0
-    )
+    eval_envs = cfg.eval_envs(backend, inline_groups(length, cfg.steps_per_chunk) if inline else 0)
     schedule = inline_eval.Schedule.of(eval_envs, length, cfg.steps_per_chunk) if inline else None
     # Keys split per iteration: the plug-in's comes last and only when there is one, so the plain
     # loop's streams do not depend on plug-ins existing.

@@ -8,6 +8,7 @@ iLQG exploration on the linear test task (480 env steps).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -97,3 +98,33 @@ def test_format_1_run_evaluates_and_resumes(legacy, capsys):
     stored = ckpt._stored_names(ckpt.latest_step())
     ckpt.close()
     assert "ext" in stored and "mb" not in stored
+
+
+def test_a_checkpoint_saved_mid_run_is_the_carry_of_its_chunk(tmp_path):
+    """`drive` saves asynchronously and donates the carry to the next chunk as soon as `save`
+    returns: the checkpoint after chunk 1 of a 3-chunk run is, bit for bit, the final carry of the
+    same run stopped after chunk 1 (CPU)."""
+    from test_train import probe_cfg
+
+    from ddpg_jax.host.driver import RunSpec, drive
+
+    cfg, hp = probe_cfg(eval_every=128, checkpoint_every=1, keep_checkpoints=5)
+    hp = type(hp)(**{k: float(v) for k, v in hp._asdict().items()})
+    states = {}
+    for chunks in (1, 3):  # 256 env steps of warm-up, then chunks of 128
+        spec = RunSpec(0, hp, tmp_path / str(chunks) / "run")
+        spec.out.mkdir(parents=True)
+        run_cfg = dataclasses.replace(cfg, total_steps=256 + chunks * 128)
+        kw = dict(progress=False, plots=False)
+        _, states[chunks] = drive(run_cfg, Probe("obs"), [spec], tmp_path / str(chunks), **kw)
+    ckpt = Checkpointer(tmp_path / "3")
+    steps = sorted(int(p.name) for p in ckpt.directory.iterdir() if p.name.isdigit())
+    assert steps == [256, 384, 512, 640]  # after the warm-up, then after each chunk
+    mid, meta = ckpt.restore(jax.eval_shape(lambda: states[1]), step=384)
+    ckpt.close()
+    assert meta["chunks_done"] == 1
+    assert int(states[3].iteration[0]) > int(mid.iteration[0]) == int(states[1].iteration[0])
+    one, restored = jax.tree.leaves(states[1]), jax.tree.leaves(mid)
+    assert len(one) == len(restored)
+    for a, b in zip(one, restored, strict=True):
+        np.testing.assert_array_equal(np.asarray(data(a)), np.asarray(data(b)))

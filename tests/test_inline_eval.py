@@ -125,10 +125,16 @@ def test_eval_inline_is_on_off_or_auto_and_auto_is_on_off_the_cpu():
         Config(eval_inline="maybe")
     table = {v: [Config(eval_inline=v).inline(b) for b in ("cpu", "gpu", "tpu")] for v in EVAL_INLINE}
     assert table == {"off": [False] * 3, "on": [True] * 3, "auto": [False, True, True]}
-    # what a run directory records: auto resolved, so a run resumes as it ran on any backend
-    auto = Config(eval_inline="auto")
-    assert (auto.resolved("cpu").eval_inline, auto.resolved("gpu").eval_inline) == ("off", "on")
-    assert auto.resolved("gpu") == dataclasses.replace(auto, eval_inline="on")
+    # what a run directory records: auto resolved, and an inline evaluation's auto episode count
+    # (its envs are in the carry), so that a run resumes as it ran on any backend
+    auto = Config(eval_inline="auto", eval_episodes=0, num_envs=128, eval_every=30_000)  # fast's
+    on_gpu, on_cpu = auto.resolved("gpu", 1000), auto.resolved("cpu", 1000)
+    assert on_gpu == dataclasses.replace(auto, eval_inline="on", eval_episodes=128)  # 4 groups of 128
+    assert on_cpu == dataclasses.replace(auto, eval_inline="off")  # separate: the count stays auto
+    assert on_gpu.resolved("cpu", 1000) == on_gpu and on_cpu.resolved("gpu", 1000) == on_cpu
+    wide = dataclasses.replace(auto, num_envs=1024)  # 29 iterations a chunk: 34 groups of 15
+    assert (wide.resolved("gpu", 1000).eval_episodes, wide.resolved("gpu", 29).eval_episodes) == (15, 512)
+    assert dataclasses.replace(auto, eval_inline="on").resolved("cpu", 1000).eval_episodes == 8
     fast, hp = make_preset("fast", "cartpole_swingup", "ddpg")
     assert fast.eval_inline == "auto"
     assert apply_overrides(fast, hp, ["eval_inline=true"])[0].eval_inline == "on"

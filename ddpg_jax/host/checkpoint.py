@@ -24,6 +24,7 @@ import orbax.checkpoint as ocp
 
 from ddpg_jax.config import ConfigError
 from ddpg_jax.host import rundir
+from ddpg_jax.host.logger import say
 from ddpg_jax.host.rundir import CHECKPOINTS
 
 CARRY_FORMAT = 2
@@ -126,8 +127,8 @@ class Checkpointer:
         its program's width (`run.program_width`: two runs per device at least on CPU, one on GPU), so
         a GPU run resumed on a CPU, or a run written before that padding, is stored at another width
         than the one asked for. The stored width (`stored_width`) is tried first, then the others in
-        turn. Returns (state, meta, the width it was stored at); re-raises the first error if none
-        fits."""
+        turn. Returns (state, meta, the width it was stored at); a one-line `ConfigError` (from the
+        first error) if none fits."""
         stored = self.stored_width()
         order = sorted(dict.fromkeys(widths), key=lambda w: w != stored)  # stable: the stored one first
         errors = []
@@ -137,11 +138,23 @@ class Checkpointer:
                 return state, meta, w
             except ValueError as err:  # orbax: "Requested shape ... is not compatible with the stored shape"
                 errors.append(err)
-        raise errors[0]
+        first = str(errors[0]).strip().splitlines()[0] if str(errors[0]).strip() else type(errors[0]).__name__
+        raise ConfigError(
+            f"{self.directory}: the stored carry does not fit this run's program; resume it with the "
+            f"config it ran with ({first[:200]})"
+        ) from errors[0]
 
-    def close(self) -> None:
-        self.manager.wait_until_finished()
-        self.manager.close()
+    def close(self, *, quiet: bool = False) -> None:
+        """Wait for the files of the last save, then close. `quiet` (another error is on its way):
+        a failure to finish is one warning line instead of an exception."""
+        try:
+            self.manager.wait_until_finished()
+            self.manager.close()
+        except Exception as err:
+            if not quiet:
+                raise
+            first = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
+            say(f"warning: the last checkpoint did not finish writing: {first}")
 
 
 def locate(run_dir: Path) -> tuple[Path, list[rundir.RunRecord], int]:

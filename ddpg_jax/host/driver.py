@@ -44,7 +44,7 @@ from ddpg_jax.host.logger import (
 from ddpg_jax.host.plots import plot_run
 from ddpg_jax.host.program_cache import ProgramCache, cache_root
 from ddpg_jax.model_based import make_plugin
-from ddpg_jax.train import RUN_AXIS, Trainer, make_train
+from ddpg_jax.train import RUN_AXIS, Trainer, episode_length, make_train
 
 
 def enable_compilation_cache(path: str | None = None) -> str:
@@ -158,11 +158,11 @@ def train_run(
     (`host.program_cache`).
     """
     validate(cfg, hp)
-    cfg = cfg.resolved(jax.default_backend())
     out = Path(out)
     if resume and not has_checkpoint(out):
         raise ConfigError(f"{out} holds no checkpoint to resume from")
     env = load_task(cfg, program_cache=program_cache)
+    cfg = cfg.resolved(jax.default_backend(), episode_length(cfg, env))  # what config.json records
     build_trainer(cfg, env, mb)  # validates the model-based options before anything is written
     spec = RunSpec(seed=seed, hp=hp, out=out)
     if total_env_steps(cfg) != cfg.total_steps and not resume:
@@ -279,8 +279,7 @@ def drive(
     compile_s = built.seconds
     t0 = time.perf_counter() - compile_s
 
-    # Saved asynchronously in one process: `save` returns once the carry is on the host (it may be
-    # donated to the next chunk then), and the files are written while training goes on.
+    # Asynchronous in one process: `save` returns with the carry on the host, free to be donated.
     ckpt = Checkpointer(state_dir, keep=cfg.keep_checkpoints, asynchronous=not distributed.multi())
     mine = set(distributed.local_runs(sharding, width))  # the runs whose records this process writes
     loggers = [Logger(r.out) if i in mine else None for i, r in enumerate(runs)]
@@ -381,13 +380,17 @@ def drive(
                     eval_return=f"{np.mean(returns):.1f}" if returns else "-",
                 )
                 bar.update(1)
+    except BaseException:  # the error that stopped the run is the one reported (NonFiniteError: exit 3)
+        ckpt.close(quiet=True)
+        raise
+    else:
+        ckpt.close()
     finally:
         if bar is not None:
             bar.close()
         for logger in loggers:
             if logger is not None:
                 logger.close()
-        ckpt.close()
 
     summaries = []
     device = versions()["device"]

@@ -75,7 +75,8 @@ def fast(env: str, algo: str = "ddpg") -> tuple[Config, HParams]:
         # more than 10 K env steps of training on cartpole: every 30 K it costs less (issue #19).
         # Auto: one episode per training env on the GPU, where 128 cost what 8 did and the
         # evaluation replays the chunk's batched physics instead of tracing it again (4.5 s of
-        # cartpole's cold start on an H100); 8 on the CPU (`Config.eval_envs`).
+        # cartpole's cold start on an H100), an inline evaluation's groups within 512 envs; 8 on
+        # the CPU (`Config.eval_envs`).
         eval_every=30_000,
         eval_episodes=0,
         # Auto: inside the chunk on the GPU, where a separate evaluation cost more than the chunk on

@@ -105,6 +105,7 @@ def load_run(path: str | Path) -> Run:
     data = rundir.read_config_record(path)
     # A key recorded later than the run ran at its default: every option was added switched off.
     cfg = {**CONFIG_DEFAULTS, **data.get("config", {})}
+    cfg["eval_inline"] = Config(eval_inline=cfg["eval_inline"]).eval_inline  # older files: bools
     hp = {**HParams()._asdict(), **data.get("hparams", {})}
     summary = rundir.read_summary(path) or {}
     steps, returns = rundir.read_curve(path)

@@ -59,7 +59,7 @@ def run_sweep(
     plan = []
     for s_point in combos(static):
         cfg_point, mb_point = split_static(s_point)
-        cfg = dataclasses.replace(base_cfg, **cfg_point).resolved(jax.default_backend())
+        cfg = dataclasses.replace(base_cfg, **cfg_point)
         mb = dataclasses.replace(base_mb, **mb_point) if base_mb is not None else None
         if cfg.noise_sigma_range is not None and "noise_sigma" in traced:
             raise ConfigError("--grid noise_sigma has no effect with noise_sigma_max > 0 (per-env σ)")
@@ -69,6 +69,7 @@ def run_sweep(
             validate(cfg, hp)
             points.append((t_point, hp))
         env_ = driver.load_task(cfg, program_cache=program_cache)
+        cfg = cfg.resolved(jax.default_backend(), episode_length(cfg, env_))  # what config.json records
         trainer = driver.build_trainer(cfg, env_, mb)
         sizes = _group_sizes(cfg, mb, env_, trainer, points[0][1], len(points) * seeds, memory_limit_gb)
         plan.append((s_point, cfg, mb, points, env_, sizes))

@@ -156,7 +156,7 @@ def breakdown(env_name: str, algo: str, preset: str, sets: list[str], total_step
     programs, abstract = {}, None  # as `programs.build` does: the carry's shapes from init's outputs
     cache = ProgramCache(tempfile.mkdtemp(prefix="ddpg-breakdown-"))  # entries of its own
     lowered = {}
-    for name in P.NAMES:
+    for name in P.NAMES[:3] if cfg.inline(jax.default_backend()) else P.NAMES:  # as `programs.build`
         t = time.perf_counter()
         entry = P._export(name, trainer, keys, hps, abstract)
         abstract = P._abstract(entry) if name == "init" else abstract

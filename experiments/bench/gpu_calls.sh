@@ -108,10 +108,10 @@ for job in "$@"; do
     start_ch_inline) timeout 200 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 1 --no-warm-xla \
         --set eval_inline=true --json $OUT/start_cheetah_inline.json 2>&1 | tail -3 ;;
     recipe_inline) timeout 330 python3 -m experiments.bench.recipe --env cartpole_swingup --threshold 800 --max-seconds 25 --after 2 \
-        --candidate "fast=" --candidate "fast_inline=eval_inline=true" \
+        --candidate "fast_separate=eval_inline=off" --candidate "fast=" \
         --json $OUT/recipe_cartpole_inline.json 2>&1 | tee $OUT/recipe_inline.log | grep -v "^  " | tail -6 ;;
     recipe_ch_inline) timeout 590 python3 -m experiments.bench.recipe --env cheetah_run --threshold 600 --max-seconds 120 --seeds 2 --after 2 \
-        --candidate "fast=" --candidate "fast_inline=eval_inline=true" \
+        --candidate "fast_separate=eval_inline=off" --candidate "fast=" \
         --json $OUT/recipe_cheetah_inline.json 2>&1 | tee $OUT/recipe_ch_inline.log | grep -v "^  " | tail -6 ;;
     start_ch0) timeout 150 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 0 --json $OUT/start_cheetah_cold.json 2>&1 | tail -4 ;;
     start_ch0_par) XLA_FLAGS=--xla_gpu_enable_llvm_module_compilation_parallelism=true timeout 150 python3 -m experiments.bench.compile_time \
