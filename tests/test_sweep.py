@@ -19,7 +19,7 @@ import pytest
 from probes import Probe
 
 from ddpg_jax import cli
-from ddpg_jax.config import HParams
+from ddpg_jax.config import ConfigError, HParams
 from ddpg_jax.host import memory, sweep, xla_flags
 from ddpg_jax.host.checkpoint import Checkpointer
 from ddpg_jax.host.driver import RunSpec, drive, program_width
@@ -396,6 +396,11 @@ def test_restore_runs_reads_the_stored_width_first(tmp_path):
         return {"w": jax.ShapeDtypeStruct((w, 2), jnp.float32), "n": jax.ShapeDtypeStruct((w,), jnp.int32)}
 
     state, meta, stored = ckpt.restore_runs(abstract_of, [2, 1, 3])
-    ckpt.close()
     assert (stored, asked, meta["chunks_done"]) == (3, [3], 1)
     np.testing.assert_array_equal(np.asarray(state["w"]), np.arange(6.0).reshape(3, 2))
+    # a carry that fits no width asked (another config's: here 4 columns) is one line, exit 2's error
+    wide = lambda w: {**abstract_of(w), "w": jax.ShapeDtypeStruct((w, 4), jnp.float32)}  # noqa: E731
+    with pytest.raises(ConfigError, match=r"the stored carry does not fit this run's program") as err:
+        ckpt.restore_runs(wide, [2, 3])
+    assert "\n" not in str(err.value) and asked[-2:] == [3, 2]  # the stored width first, then the rest
+    ckpt.close()
