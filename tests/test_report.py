@@ -190,6 +190,18 @@ def test_a_key_newer_than_a_run_reads_as_its_default(tmp_path):
     ]
 
 
+def test_eval_inline_recorded_as_a_bool_reads_as_off_or_on(tmp_path):
+    # config.json before eval_inline became off / on / auto held a bool: false groups with "off"
+    # (and with a run that predates the key), true with "on"
+    for seed, value in enumerate((False, "off", None, True, "on")):
+        make_run(tmp_path / f"s{seed}", seed=seed, **({} if value is None else {"eval_inline": value}))
+    groups = rp.group_runs([rp.load_run(p) for p in rundir.find_runs(tmp_path)])
+    assert [(g.label, sorted(r.seed for r in g.runs)) for g in groups] == [
+        ("ddpg/fast eval_inline=off", [0, 1, 2]),
+        ("ddpg/fast eval_inline=on", [3, 4]),
+    ]
+
+
 def test_report_table_and_plots(tmp_path, capsys):
     make_sweep(tmp_path)
     args = cli.ReportArgs(dir=str(tmp_path), n_boot=500)

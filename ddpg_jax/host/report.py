@@ -103,8 +103,7 @@ def load_run(path: str | Path) -> Run:
     """Read one run directory; raises ValueError when it has no finite evaluation return."""
     path = Path(path)
     data = rundir.read_config_record(path)
-    # A key recorded later than the run ran at its default: every option was added switched off.
-    cfg = {**CONFIG_DEFAULTS, **data.get("config", {})}
+    cfg = {**CONFIG_DEFAULTS, **data.get("config", {})}  # keys added later ran at their defaults (off)
     cfg["eval_inline"] = Config(eval_inline=cfg["eval_inline"]).eval_inline  # older files: bools
     hp = {**HParams()._asdict(), **data.get("hparams", {})}
     summary = rundir.read_summary(path) or {}
