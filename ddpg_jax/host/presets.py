@@ -104,7 +104,7 @@ FAST_BY_TASK: dict[str, dict] = {
     # batch 4 096 reached 800 in 1 of 3 seeds within 2.1 M env steps (the recipe above: 3 of 3 after
     # 125 K). On an H100, cheetah_run, 2 seeds vmapped (RESULTS.md, session 22): 600 after a median
     # 39.1 s of training and 1.69 M env steps, against 44.3 s and 4.18 M for 1 024 envs × 4 updates
-    # of 4 096; solo, the 128-env recipe took 103.2 s from the start (32.0 s compiling) to 600.
+    # of 4 096; solo, the 128-env recipe took 103.2 s to 600, 32.0 s of it compiling.
     # Measured for DDPG on cheetah_run only.
     "cheetah_run": dict(
         num_envs=512, updates_per_step=8, batch_size=2048, eval_every=100_000, total_steps=3_000_000
