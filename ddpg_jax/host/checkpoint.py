@@ -138,10 +138,9 @@ class Checkpointer:
                 return state, meta, w
             except ValueError as err:  # orbax: "Requested shape ... is not compatible with the stored shape"
                 errors.append(err)
-        first = str(errors[0]).strip().splitlines()[0] if str(errors[0]).strip() else type(errors[0]).__name__
         raise ConfigError(
             f"{self.directory}: the stored carry does not fit this run's program; resume it with the "
-            f"config it ran with ({first[:200]})"
+            f"config it ran with ({_first_line(errors[0])})"
         ) from errors[0]
 
     def close(self, *, quiet: bool = False) -> None:
@@ -153,8 +152,12 @@ class Checkpointer:
         except Exception as err:
             if not quiet:
                 raise
-            first = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
-            say(f"warning: the last checkpoint did not finish writing: {first}")
+            say(f"warning: the last checkpoint did not finish writing: {_first_line(err)}")
+
+
+def _first_line(err: BaseException) -> str:
+    """An error as one short line (its message's first line, or its type's name)."""
+    return (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
 
 
 def locate(run_dir: Path) -> tuple[Path, list[rundir.RunRecord], int]:
