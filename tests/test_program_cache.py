@@ -267,3 +267,53 @@ def test_two_processes_fill_the_same_entry_at_once(tmp_path, cache_dir):
         loaded is not None
         and loaded[0].serialize() == program_cache.ProgramCache(directory).load("s", "source")[0].serialize()
     )
+
+
+class _Lowered:
+    """A stand-in for a lowered program: `compile()` returns a callable naming it, after `gate` opens."""
+
+    def __init__(self, name: str, gate=None, fail: bool = False):
+        self.name, self.gate, self.fail = name, gate, fail
+
+    def compile(self):
+        if self.gate is not None:
+            assert self.gate.wait(30)
+        if self.fail:
+            raise RuntimeError(f"{self.name} failed to compile")
+        return lambda *args: (self.name, args)
+
+
+def test_each_program_waits_for_its_own_compile_only(monkeypatch):
+    """init runs while the chunk still compiles; a program that failed to compile raises at its call."""
+    import threading
+    import time
+
+    gate = threading.Event()
+    compiler = programs._Compiler(3)
+    for lowered in (_Lowered("init"), _Lowered("chunk", gate), _Lowered("evaluate", fail=True)):
+        compiler.submit(lowered)
+    init, chunk, evaluate = compiler.results()
+    assert init(1, 2) == ("init", (1, 2))
+    assert not chunk.job.done()  # still compiling: init did not wait for it
+    with pytest.raises(RuntimeError, match="evaluate failed to compile"):
+        evaluate()
+    opened = time.perf_counter()
+    gate.set()
+    assert chunk(3) == ("chunk", (3,)) and init.wait() < opened <= chunk.wait()  # when each was compiled
+    compiler.close()
+    # DDPG_JAX_WAIT_ALL=1 (the benchmarks' baseline): results() returns once every program is compiled
+    monkeypatch.setenv("DDPG_JAX_WAIT_ALL", "1")
+    gate = threading.Event()
+    compiler = programs._Compiler(2)
+    compiler.submit(_Lowered("init"))
+    compiler.submit(_Lowered("chunk", gate))
+    threading.Timer(0.3, gate.set).start()
+    t = time.perf_counter()
+    pending = compiler.results()
+    assert time.perf_counter() - t >= 0.25 and all(isinstance(p.job, tuple) for p in pending)
+    compiler.close()
+    # DDPG_JAX_SERIAL_COMPILE=1: each compiled in this thread, at submit
+    monkeypatch.setenv("DDPG_JAX_SERIAL_COMPILE", "1")
+    compiler = programs._Compiler(1)
+    compiler.submit(_Lowered("init"))
+    assert isinstance(compiler.pending[0].job, tuple) and compiler.results()[0]() == ("init", ())

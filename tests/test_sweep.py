@@ -299,6 +299,26 @@ def test_sharded_sweep_equals_unsharded(tmp_path):
     assert summary["runs_in_program"] == 3
 
 
+def test_host_memory_counts_the_page_cache_it_can_drop():
+    free = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
+    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    assert 0.9 * free <= memory.host_available_bytes() <= total  # (free pages move between the reads)
+
+
+def test_a_train_run_that_cannot_fit_exits_2_before_anything_is_written(capsys, tmp_path, monkeypatch):
+    monkeypatch.setattr(memory, "available_bytes", lambda limit_gb: 2**30)  # 1 GiB free
+    out = tmp_path / "px"  # from pixels: 36 864 B a transition of 64×64 frames, ×10⁶ ≈ 34 GiB a run
+    argv = ["train", "--env", "cartpole_swingup", "--out", str(out), "--set", "pixels=true"]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "1.00 GiB is free; lower replay_capacity" in err[0], err
+    # two runs (a CPU program's least) of 10⁶ × (36 864 + 36 + 36 864 / 334) B of replay: 68.94 GiB, and
+    # their networks and working memory
+    need = float(err[0].split("needs ~")[1].split(" GiB")[0])
+    assert 2 * 1e6 * (36_864 + 36 + 36_864 / 334) / 2**30 < need < 75, err
+    assert not out.exists()
+
+
 @pytest.mark.parametrize(
     "argv, needle",
     [
@@ -343,10 +363,11 @@ def test_eval_restores_the_checkpoint_and_reports_returns(tmp_path, capsys, monk
     phases = [
         "drive",
         "set_up",
-        "compiled",
+        "init_compiled",  # the other programs compile on while init and the warm-up run
         "initialized",
         "warmed_up",
         "checkpointed",
+        "compiled",
         "first_chunk",
         "first_evaluation",
     ]

@@ -29,7 +29,7 @@ import numpy as np
 import envs
 from ddpg_jax import agents
 from ddpg_jax.config import Config, ConfigError, HParams, MBConfig, validate
-from ddpg_jax.host import distributed, program_cache, programs, rundir, task
+from ddpg_jax.host import distributed, memory, program_cache, programs, rundir, task
 from ddpg_jax.host.checkpoint import Checkpointer, has_checkpoint
 from ddpg_jax.host.logger import (
     Logger,
@@ -154,8 +154,7 @@ def train_run(
 ) -> RunResult:
     """Train one run end to end and write its run directory. Raises ConfigError / NonFiniteError.
 
-    `mb` switches on NAF's model-based acceleration; `program_cache=False` compiles every program
-    (`host.program_cache`).
+    `mb` switches on NAF's model-based acceleration; `program_cache=False` compiles every program.
     """
     validate(cfg, hp)
     out = Path(out)
@@ -163,6 +162,7 @@ def train_run(
         raise ConfigError(f"{out} holds no checkpoint to resume from")
     env = load_task(cfg, program_cache=program_cache)
     cfg = cfg.resolved(jax.default_backend(), episode_length(cfg, env))  # what config.json records
+    memory.check_fits(cfg, env.spec, episode_length(cfg, env), min_runs_per_device())
     build_trainer(cfg, env, mb)  # validates the model-based options before anything is written
     spec = RunSpec(seed=seed, hp=hp, out=out)
     if total_env_steps(cfg) != cfg.total_steps and not resume:
@@ -267,17 +267,16 @@ def drive(
     cache = ProgramCache(enabled=program_cache)
     timeline["set_up"] = time.time()
     # Unsharded programs need only the inputs' shapes: the process's first transfer to the card
-    # (1.2 s on an H100, benchmarks/RESULTS.md) runs in a thread while they load or compile.
+    # (1.2 s on an H100, benchmarks/RESULTS.md) runs in a thread while they load or compile. The
+    # run's wall clock (metrics' "wall") counts its compile.
     with ThreadPoolExecutor(1) as pool:
-        placed = pool.submit(inputs) if sharding is None else None
+        placed, t0 = pool.submit(inputs) if sharding is None else None, time.perf_counter()
         shapes = jax.eval_shape(inputs) if placed else inputs()  # sharded: placed here, with the peers
         built = programs.build(trainer, cfg, mb, env, *shapes, sharding, cache)
         keys, hps = placed.result() if placed else shapes
-    timeline["compiled"] = time.time()
+    timeline["init_compiled"] = time.time()  # the others compile on while init and the warm-up run
     cache.record(str(state_dir))
     init, warmup, chunk, evaluate = built.init, built.warmup, built.chunk, built.evaluate
-    compile_s = built.seconds
-    t0 = time.perf_counter() - compile_s
 
     # Asynchronous in one process: `save` returns with the carry on the host, free to be donated.
     ckpt = Checkpointer(state_dir, keep=cfg.keep_checkpoints, asynchronous=not distributed.multi())
@@ -328,6 +327,7 @@ def drive(
         # A first checkpoint before any update: a run never ends without one to fall back to.
         ckpt.save(warmup_steps, state, {"chunks_done": 0, "histories": histories})
         timeline["checkpointed"] = time.time()
+    compile_s, timeline["compiled"] = built.ready(), time.time()  # the chunk's compile, if still running
 
     bar = progress_bar(
         progress and distributed.is_main(), total=cfg.num_chunks, initial=start_chunk, desc=cfg.env

@@ -41,6 +41,19 @@ def bytes_per_run(cfg: Config, obs_dim: int, act_dim: int, episode_length: int) 
     return int(per_transition * cfg.replay_capacity + params + work)
 
 
+def check_fits(cfg: Config, spec: Any, episode_length: int, runs: int, limit_gb: float | None = None) -> None:
+    """Raises a one-line ConfigError, before anything compiles, when a program of `runs` runs of `cfg`
+    (by `bytes_per_run`, the sweep's estimate) does not fit in the device's free memory."""
+    per_run = bytes_per_run(cfg, spec.obs_dim, spec.act_dim, episode_length)
+    available = available_bytes(limit_gb)
+    if runs * per_run > available:
+        raise ConfigError(
+            f"{cfg.env}: the program of {runs} run(s) needs ~{runs * per_run / 2**30:.2f} GiB (its replay of "
+            f"{cfg.replay_capacity} transitions dominates) but {available / 2**30:.2f} GiB is free; "
+            "lower replay_capacity or num_envs"
+        )
+
+
 def carry_bytes(trainer: Any, hp: HParams) -> int:
     """Bytes of one run's carry (`trainer.init`'s output), from its abstract shapes; traces, never runs."""
     abstract = jax.eval_shape(trainer.init, jax.random.key(0), hp)
@@ -53,7 +66,20 @@ def available_bytes(limit_gb: float | None) -> int:
     stats = jax.local_devices()[0].memory_stats() or {}  # this process's (of a sweep over several)
     if "bytes_limit" in stats:
         return int(0.9 * (stats["bytes_limit"] - stats.get("bytes_in_use", 0)))
-    return int(0.7 * os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES"))
+    return int(0.7 * host_available_bytes())
+
+
+def host_available_bytes() -> int:
+    """RAM a new allocation can get: Linux's MemAvailable (free pages and the page cache it can
+    drop), else the free pages alone."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
 
 
 def group_sizes(num_runs: int, per_run: int, available: int, devices: int, per_device: int = 1) -> list[int]:

@@ -1,7 +1,8 @@
 """A run's four compiled programs — init, warm-up, chunk, evaluation — traced once and kept as
 exported programs in the program cache (`host.program_cache`), and compiled by XLA (each in a thread
 of its own as soon as it is traced, while the next one is traced; from XLA's persistent cache when it
-has them).
+has them). `build` returns once init is compiled: each program waits for its own compile at its first
+call, so init and the warm-up run while the chunk still compiles or loads (`Programs.ready`).
 
 Each is the trainer's function vmapped over the run axis (named `train.RUN_AXIS`, so that a plug-in
 can take a `lax.cond` branch once for all runs) and jitted, with the carry donated to the warm-up
@@ -42,8 +43,8 @@ class Programs(NamedTuple):
     chunk: Any  # (carry, hps) -> (carry, metrics)  (carry donated)
     evaluate: Any  # (carry, hps) -> (carry, metrics); None when the evaluation is inline (`Config.inline`)
     abstract: Any  # the carry's ShapeDtypeStructs, [W, ...]
-    seconds: float  # loading or tracing, and compiling, all four
     loaded: tuple[str, ...]  # the names that came from the program cache
+    ready: Any  # () -> seconds: waits for every compile, says so once; loading or tracing, and compiling, all
 
 
 def build(
@@ -88,53 +89,83 @@ def build(
         say(f"{cfg.env}: tracing {', '.join(traced)} for {keys.shape[0]} run(s) × {cfg.num_envs} env(s) …")
     t = time.perf_counter()
     xla = XLACacheEvents()
-    with _Compiler(len(names)) as compiler:
-        for name in names:  # init first: its outputs are the carry's shapes
-            abstract = _abstract(exported["init"]) if name != "init" else None
-            if name not in exported:
-                with _gc_paused():
-                    exported[name] = _export(name, trainer, keys, hps, abstract)
-                if name in keyed:
-                    cache.store(keyed[name], *exported[name])
-            compiler.submit(
-                _callable(name, exported[name], (keys, hps) if abstract is None else (abstract, hps))
-            )
-        if traced:
-            say(f"{cfg.env}: traced and exported {', '.join(traced)} in {time.perf_counter() - t:.1f} s")
-        waited = time.perf_counter()
-        compiled = compiler.results()
-    now = time.perf_counter()
-    say(
-        f"{cfg.env}: compiled {', '.join(names)} in {now - t:.1f} s, {now - waited:.1f} s of it after "
-        f"tracing, on {jax.devices()[0].device_kind} (XLA's persistent cache: {xla.close()})"
-    )
-    compiled += [None] * (len(NAMES) - len(names))
-    return Programs(*compiled, abstract=_abstract(exported["init"]), seconds=now - t0, loaded=loaded)
+    compiler = _Compiler(len(names))
+    for name in names:  # init first: its outputs are the carry's shapes
+        abstract = _abstract(exported["init"]) if name != "init" else None
+        if name not in exported:
+            with _gc_paused():
+                exported[name] = _export(name, trainer, keys, hps, abstract)
+            if name in keyed:
+                cache.store(keyed[name], *exported[name])
+        compiler.submit(_callable(name, exported[name], (keys, hps) if abstract is None else (abstract, hps)))
+    if traced:
+        say(f"{cfg.env}: traced and exported {', '.join(traced)} in {time.perf_counter() - t:.1f} s")
+    waited = time.perf_counter()
+    pending = compiler.results()
+    pending[0].wait()  # init: the carry's first program; the others still compiling
+
+    @functools.cache
+    def ready() -> float:
+        done = max(p.wait() for p in pending)
+        compiler.close()
+        after, device = max(done - waited, 0), jax.devices()[0].device_kind
+        say(
+            f"{cfg.env}: compiled {', '.join(names)} in {done - t:.1f} s, {after:.1f} s of it after tracing, "
+            f"on {device} (XLA's persistent cache: {xla.close()})"
+        )
+        return done - t0
+
+    none = [None] * (len(NAMES) - len(names))
+    return Programs(*pending, *none, abstract=_abstract(exported["init"]), loaded=loaded, ready=ready)
 
 
 class _Compiler:
     """XLA compiles each program in a thread of its own as soon as it is traced, while the next is
     traced: XLA runs outside the GIL, tracing holds it, so only the last program's compile is left
-    once tracing ends. `DDPG_JAX_SERIAL_COMPILE=1` compiles each in turn, in this thread. Compiled
-    code does not depend on either: the same HLO gives the same executable."""
+    once tracing ends — and it goes on while the first programs run. `DDPG_JAX_SERIAL_COMPILE=1`
+    compiles each in turn, in this thread. Compiled code does not depend on either: the same HLO
+    gives the same executable. `DDPG_JAX_WAIT_ALL=1` (a benchmark's baseline) waits for every
+    program before the first runs."""
 
     def __init__(self, workers: int):
         serial = os.environ.get("DDPG_JAX_SERIAL_COMPILE") == "1"
+        self.wait_all = os.environ.get("DDPG_JAX_WAIT_ALL") == "1"
         self.pool = None if serial else ThreadPoolExecutor(max_workers=workers)
-        self.pending: list[Any] = []
-
-    def __enter__(self) -> _Compiler:
-        return self
-
-    def __exit__(self, *_: Any) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
+        self.pending: list[_Pending] = []
 
     def submit(self, lowered: Any) -> None:
-        self.pending.append(lowered.compile() if self.pool is None else self.pool.submit(lowered.compile))
+        def compile_():
+            return lowered.compile(), time.perf_counter()
 
-    def results(self) -> list[Any]:
-        return [p if self.pool is None else p.result() for p in self.pending]
+        self.pending.append(_Pending(compile_() if self.pool is None else self.pool.submit(compile_)))
+
+    def results(self) -> list[_Pending]:
+        if self.wait_all:
+            for p in self.pending:
+                p.wait()
+        return self.pending
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True)
+
+
+class _Pending:
+    """A program compiling in a thread (or compiled): its first call waits for its own compile only;
+    an error compiling it is raised there."""
+
+    def __init__(self, job: Any):
+        self.job = job  # a Future of (callable, perf_counter when compiled), or that pair
+
+    def wait(self) -> float:
+        """Blocks until compiled; the `time.perf_counter()` at which it was."""
+        if not isinstance(self.job, tuple):
+            self.job = self.job.result()
+        return self.job[1]
+
+    def __call__(self, *args: Any) -> Any:
+        self.wait()
+        return self.job[0](*args)
 
 
 @contextlib.contextmanager
@@ -214,13 +245,16 @@ def _sharded(trainer: Trainer, names, keys, hps, sharding, t0: float) -> Program
     """Several devices: the programs jitted with the run axis sharded (no export, no cache)."""
     jit = functools.partial(jax.jit, out_shardings=sharding)
     abstract = jax.eval_shape(jax.vmap(trainer.init), keys, hps)
-    with _Compiler(len(names)) as compiler:  # each traced, then compiled while the next is traced
-        for name in names:
-            fn = jit(_function(name, trainer), donate_argnums=0 if name in DONATED else ())
-            compiler.submit(fn.lower(*((keys, hps) if name == "init" else (abstract, hps))))
-        compiled = compiler.results() + [None] * (len(NAMES) - len(names))
+    compiler = _Compiler(len(names))  # each traced, then compiled while the next is traced
+    for name in names:
+        fn = jit(_function(name, trainer), donate_argnums=0 if name in DONATED else ())
+        compiler.submit(fn.lower(*((keys, hps) if name == "init" else (abstract, hps))))
+    pending = compiler.results()
+    done = max(p.wait() for p in pending)
+    compiler.close()
     say(f"compiled {', '.join(names)} for {keys.shape[0]} runs sharded over {len(jax.devices())} devices")
-    return Programs(*compiled, abstract=abstract, seconds=time.perf_counter() - t0, loaded=())
+    none = [None] * (len(NAMES) - len(names))
+    return Programs(*pending, *none, abstract=abstract, loaded=(), ready=lambda: done - t0)
 
 
 class XLACacheEvents:

@@ -15,8 +15,8 @@ program cache); the others are warm with both. Each run is one chunk after the w
   modification time, exact while the run has one chunk);
 - ``process_wall_s``: the whole process, imports, checkpoints and plots included;
 - ``timeline_s``: from the process start to the end of each phase the trainer records
-  (`summary.json`'s timeline: drive, compiled, warmed_up, checkpointed — where the first chunk
-  begins —, first_chunk, first_evaluation);
+  (`summary.json`'s timeline: drive, set_up, init_compiled, initialized, warmed_up, checkpointed,
+  compiled — every program, where the first chunk begins —, first_chunk, first_evaluation);
 - the cache's size after the run.
 
 Targets (#19): on a GPU, process start to the first chunk ≤ 5 s warm; compile ≤ 20 s cold on
@@ -105,7 +105,7 @@ def train_once(
         "cache_files": files,
         "cache_bytes": size,
         # process start to where each phase of the start ended (summary.json's timeline, when the
-        # trainer writes one): `checkpointed` is where the first chunk begins
+        # trainer writes one): `compiled` is where the first chunk begins
         "timeline_s": {k: round(v - start_epoch, 3) for k, v in summary.get("timeline", {}).items()},
     }
 

@@ -7,6 +7,8 @@ pulled in torch — which a cold run had already imported with the task. Each mo
 process (one chunk) over the same cache, filled by a cold run first:
 
 - ``plain``: `train` as a user runs it — the baseline;
+- ``wait_all``: `plain` with `DDPG_JAX_WAIT_ALL=1`: every program loaded before init runs (the
+  start before session 23, where init and the warm-up ran while the chunk still loaded);
 - ``twice``: two runs in one process; the second loads its programs again: a cost paid once per
   process (the card's libraries) is gone in it, one paid per executable is not;
 - ``ops``: first, small programs (elementwise, dots, a sort, random bits) compiled, then each run
@@ -18,9 +20,9 @@ process (one chunk) over the same cache, filled by a cold run first:
   frame of this repository that led there.
 
 Each row gives the phases of the start (seconds from the process start, `summary.json`'s
-timeline) and the gaps that matter: ``init_first_run_s`` (compiled → initialized: the loggers'
+timeline) and the gaps that matter: ``init_first_run_s`` (init compiled → initialized: the loggers'
 and checkpointer's creation, then init's first run), ``load_s``
-(set_up → compiled), ``start_to_first_chunk_s``. ``--tiny`` runs CPU sizes.
+(set_up → compiled: every program), ``start_to_first_chunk_s``. ``--tiny`` runs CPU sizes.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from pathlib import Path
 from experiments.bench.common import Rows
 from experiments.bench.compile_time import TINY_SETS, train_argv
 
-MODES = ("plain", "twice", "ops", "prewarm", "sample")
+MODES = ("plain", "wait_all", "twice", "ops", "prewarm", "sample")
 MARK = "FIRST_RUN "  # the child's result line
 
 
@@ -79,8 +81,12 @@ def windows(samples: list, at: dict, top: int = 5) -> dict:
     """The samples of each phase of the start, counted by their innermost 3 frames and by the
     innermost frame of this repository's code (where the time is spent, and which of our lines
     called it)."""
+    first = at.get("init_compiled", at["compiled"])  # before session 23 every program loaded first
     edges = [("imports", 0.0, at["drive"]), ("set_up", at["drive"], at["set_up"])]
-    edges += [("load", at["set_up"], at["compiled"]), ("init", at["compiled"], at["initialized"])]
+    edges += [("load", at["set_up"], first), ("init", first, at["initialized"])]
+    if "init_compiled" in at:  # the warm-up and first checkpoint, then what is left of the chunk's load
+        edges += [("warmup", at["initialized"], at["checkpointed"])]
+        edges += [("wait", at["checkpointed"], at["compiled"])]
     out = {}
     for name, lo, hi in edges:
         inner: dict = {}
@@ -105,8 +111,8 @@ def phases(out: Path, epoch: float) -> dict:
     at = {k: round(v - epoch, 3) for k, v in timeline.items()}
     return {
         "timeline_s": at,
-        "load_s": round(at["compiled"] - at["set_up"], 3),
-        "init_first_run_s": round(at["initialized"] - at["compiled"], 3),
+        "load_s": round(at["compiled"] - at["set_up"], 3),  # every program (init's alone: init_compiled)
+        "init_first_run_s": round(at["initialized"] - at.get("init_compiled", at["compiled"]), 3),
         "start_to_first_chunk_s": at.get("first_chunk"),
     }
 
@@ -198,8 +204,10 @@ def main(argv=None) -> int:
     train = [*train_argv(args, sets, out), "--total-steps", "1"]
     for mode in ["cold", *modes]:
         env = {**os.environ, "DDPG_JAX_CACHE": str(cache), "FIRST_RUN_EPOCH": repr(time.time())}
+        if mode == "wait_all":
+            env["DDPG_JAX_WAIT_ALL"] = "1"
         cmd = [sys.executable, "-m", "experiments.bench.first_run", "--child"]
-        cmd += ["plain" if mode == "cold" else mode, str(out), *train]
+        cmd += ["plain" if mode in ("cold", "wait_all") else mode, str(out), *train]
         t = time.perf_counter()
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.timeout)
         wall = time.perf_counter() - t
