@@ -24,7 +24,7 @@ sys.path.insert(0, str(ROOT))  # `experiments` is a top-level package of the rep
 from probes import Probe  # noqa: E402
 
 import ddpg_jax.host.driver  # noqa: E402
-from experiments.bench import compile_time, envload, isolate, kernel, memory, peers, recipe, rollout  # noqa: E402
+from experiments.bench import compile_time, conv, envload, isolate, kernel, memory, peers, recipe, rollout  # noqa: E402
 from experiments.bench import run as bench_run  # noqa: E402
 
 TESTS = Path(__file__).parent
@@ -59,6 +59,16 @@ def test_kernel_tiny_rows(tmp_path):
     assert "ratio_to_plain" not in plain
     assert ours["algo"] == "td3" and ours["replay_sample"] and ours["ratio_to"] == "plain_td3"
     assert ours["ratio_to_plain"] == pytest.approx(ours["updates_per_s"] / plain["updates_per_s"])
+
+
+def test_conv_tiny_rows_time_both_convolutions_on_the_same_features(tmp_path):
+    out = tmp_path / "conv.json"
+    assert conv.main(["--tiny", "--json", str(out)]) == 0
+    meta, rows = rows_of(out)
+    assert meta["image_shape"] == [16, 16, 9] and [r["impl"] for r in rows] == ["im2col", "lax_conv"]
+    for r in rows:  # the encoder's features agree to float32 rounding; the frames/s are batch / time
+        assert r["batch"] == 4 and r["max_abs_diff"] < 1e-5 and r["ms_per_pass"] > 0
+        assert r["frames_per_s"] == pytest.approx(4 / (r["ms_per_pass"] / 1e3))
 
 
 def test_memory_tiny_rows(tmp_path, probe_env):
