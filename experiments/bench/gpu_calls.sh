@@ -16,6 +16,7 @@
 #   RECIPE=num_envs=1024,... bash experiments/bench/gpu_calls.sh peers_cp   # issue #20, ~590 s
 #   bash experiments/bench/gpu_calls.sh conv pixels_grid                       # issue #22: the encoder's im2col vs XLA's convolution; pixel updates fewer / bf16, ~600 s
 #   bash experiments/bench/gpu_calls.sh pixels_grid                            # issue #22: pixel updates fewer / bf16, ~560 s
+#   bash experiments/bench/gpu_calls.sh anchors_walker                         # issue #23: walker_walk's anchor alone, ~590 s (hopper_stand: > 1 000 s a full episode, not yet callable)
 #   bash experiments/bench/gpu_calls.sh anchors                                # issue #23, ~560 s
 #   bash experiments/bench/gpu_calls.sh table_fast_a                           # issue #23, ~500 s
 #   bash experiments/bench/gpu_calls.sh start_ch                               # #19: cheetah cold + warm start, ~200 s
@@ -134,6 +135,9 @@ for job in "$@"; do
         --candidate "px_u4=pixels=true,replay_capacity=200000,updates_per_step=4" \
         --candidate "px_bf16=pixels=true,replay_capacity=200000,bf16=true" \
         --json $OUT/pixels_grid_cartpole.json 2>&1 | grep -v "^  " | tail -8 ;;
+    anchors_walker) # one task a call: session 23's two-task call (8 episodes) compiled in 130 s and ran out of time inside walker's
+        timeout 585 python3 -m experiments.bench.planner --tasks walker_walk --episodes 4 --random-episodes 16 --anchors $OUT/anchors \
+          --json $OUT/planner_walker.json 2>&1 | tail -6 ;;
     anchors) timeout 560 python3 -m experiments.bench.planner --tasks reacher_easy,walker_walk,hopper_stand --episodes 8 --anchors $OUT/anchors \
         --json $OUT/planner_sampling.json 2>&1 | tail -12 ;;
     peers_cp) timeout 590 python3 -m experiments.bench.peers --figures brax_sac,ours_score --max-seconds 150 \
