@@ -16,7 +16,7 @@
 #   RECIPE=num_envs=1024,... bash experiments/bench/gpu_calls.sh peers_cp   # issue #20, ~590 s
 #   bash experiments/bench/gpu_calls.sh conv pixels_grid                       # issue #22: the encoder's im2col vs XLA's convolution; pixel updates fewer / bf16, ~600 s
 #   bash experiments/bench/gpu_calls.sh pixels_grid                            # issue #22: pixel updates fewer / bf16, ~560 s
-#   bash experiments/bench/gpu_calls.sh anchors_walker                         # issue #23: walker_walk's anchor alone, ~590 s (hopper_stand: > 1 000 s a full episode, not yet callable)
+#   bash experiments/bench/gpu_calls.sh anchors_walker                         # issue #23: walker_walk's anchor alone, ~590 s (hopper_stand's step is ~3× walker's on the CPU: likely too long for one call)
 #   bash experiments/bench/gpu_calls.sh anchors                                # issue #23, ~560 s
 #   bash experiments/bench/gpu_calls.sh table_fast_a                           # issue #23, ~500 s
 #   bash experiments/bench/gpu_calls.sh start_ch                               # #19: cheetah cold + warm start, ~200 s
