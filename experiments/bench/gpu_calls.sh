@@ -11,6 +11,7 @@
 #   bash experiments/bench/gpu_calls.sh recipe_ch                              # #20: cheetah, new fast vs old, ~500 s
 #   bash experiments/bench/gpu_calls.sh start_ch recipe_ch1                    # #19 + #20: cheetah start, then the new fast alone, ~450 s
 #   SEED=2 bash experiments/bench/gpu_calls.sh peers_ch                        # #20: cheetah vs Brax SAC (fast's 512-env cheetah), ~240 s
+#   SEED=0 bash experiments/bench/gpu_calls.sh peers_iso_ch                    # #20: cheetah, each side in its own process, cold then warm (SAC's warm start), ~500 s
 #   SEEDS=0,1 bash experiments/bench/gpu_calls.sh peers_iso                    # #20: cartpole, a process per seed and side, cold then warm, ~450 s
 #   PX_SECONDS=150 bash experiments/bench/gpu_calls.sh pixels_cp pixels_re     # issue #22, pixels to 800 on cartpole and reacher, ~2 × 280 s
 #   RECIPE=num_envs=1024,... bash experiments/bench/gpu_calls.sh peers_cp   # issue #20, ~590 s
@@ -96,6 +97,8 @@ for job in "$@"; do
     peers_iso) items=$(echo "${SEEDS:-0}" | tr ',' '\n' | sed 's/^/CartpoleSwingup:800:/' | paste -sd,)
         timeout 590 python3 -m experiments.bench.peers --figures brax_sac,ours_score --max-seconds 150 --isolate both \
         ${OURS_SET:+--ours-set "$OURS_SET"} --score-tasks "$items" --json $OUT/peers_iso_cartpole_s$(echo ${SEEDS:-0} | tr , -).json 2>&1 | cut -c1-400 | tail -14 ;;
+    peers_iso_ch) timeout 590 python3 -m experiments.bench.peers --figures brax_sac,ours_score --max-seconds 240 --isolate both \
+        --ours-set total_steps=${CH_STEPS:-3000000} --score-tasks CheetahRun:600:${SEED:-0} --json $OUT/peers_iso_cheetah_s${SEED:-0}.json 2>&1 | cut -c1-400 | tail -10 ;;
     start_ch) timeout 240 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 1 --breakdown --json $OUT/start_cheetah.json 2>&1 | tail -10 ;;
     envload) timeout 60 python3 -m experiments.bench.envload --env cheetah_run --top 20 2>&1 | tail -48 ;;
     start_cp2) rm -rf /tmp/cp_cache; timeout 150 python3 -m experiments.bench.compile_time --env cartpole_swingup --warm-runs 2 --no-warm-xla \
