@@ -33,6 +33,7 @@ ILQG_MODELS = ("fitted", "true")
 ILQG_COSTS = ("shaped", "reward")
 EVAL_EPISODES_CPU = 8  # eval_episodes=0 (auto) on the CPU: at most this many (`Config.eval_envs`)
 EVAL_INLINE = ("off", "on", "auto")
+CONVS = ("patches", "xla")
 INLINE_EVAL_ENVS = 512  # eval_episodes=0 (auto), inline: at most this many eval envs in each step
 # eval_inline's other spellings of on and off: old config.json files hold bools; `--set eval_inline=true`
 _ON_OFF = dict.fromkeys((True, "true", "yes", "1"), "on") | dict.fromkeys((False, "false", "no", "0"), "off")
@@ -127,11 +128,14 @@ class Config:
     """Pixels: height and width of each rendered frame."""
     frames: int = 3
     """Pixels: the action repeat and the frames stacked per observation (the paper's 3)."""
+    conv: str = "patches"
+    """Pixels: the encoder's convolutions as one matrix product over the image's patches
+    ("patches", im2col: fast in XLA's CPU loops) or as XLA's convolution ("xla"; `networks.Conv`)."""
 
     def __post_init__(self) -> None:
         spelled = self.eval_inline.lower() if isinstance(self.eval_inline, str) else self.eval_inline
         object.__setattr__(self, "eval_inline", _ON_OFF.get(spelled, spelled))  # frozen
-        _check_choices(self, algo=ALGOS, norm=NORMS, noise=NOISES, eval_inline=EVAL_INLINE)
+        _check_choices(self, algo=ALGOS, norm=NORMS, noise=NOISES, eval_inline=EVAL_INLINE, conv=CONVS)
 
     # Derived sizes ---------------------------------------------------------------------------
     @property
@@ -310,7 +314,7 @@ MB_KEYS = tuple(f.name for f in dataclasses.fields(MBConfig))
 
 def validate(cfg: Config, hp: HParams) -> None:
     """Raise `ConfigError` (one line) for anything that cannot run. Call before tracing."""
-    _check_choices(cfg, algo=ALGOS, norm=NORMS, noise=NOISES)
+    _check_choices(cfg, algo=ALGOS, norm=NORMS, noise=NOISES, conv=CONVS)
     for name in (
         "total_steps",
         "num_envs",

@@ -74,6 +74,7 @@ class Conv(nn.Module):
     features: int
     size: int = 3
     stride: int = 1
+    impl: str = "patches"  # "xla": the same kernel through `lax.conv_general_dilated` (cuDNN on a GPU)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -81,6 +82,9 @@ class Conv(nn.Module):
         fan_in = k * k * x.shape[-1]
         kernel = self.param("kernel", fan_in_uniform(1.0 / fan_in**0.5), (k, k, x.shape[-1], self.features))
         bias = self.param("bias", fan_in_uniform(1.0 / fan_in**0.5), (self.features,))
+        if self.impl == "xla":
+            dims = ("NHWC", "HWIO", "NHWC")
+            return jax.lax.conv_general_dilated(x, kernel, (s, s), "VALID", dimension_numbers=dims) + bias
         rows, cols = (x.shape[1] - k) // s + 1, (x.shape[2] - k) // s + 1
         patches = [
             x[:, i : i + s * (rows - 1) + 1 : s, j : j + s * (cols - 1) + 1 : s]
@@ -97,13 +101,14 @@ class Encoder(nn.Module):
 
     image_shape: tuple[int, int, int]
     filters: int = 32
+    conv: str = "patches"  # `Conv.impl`
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
         batch = obs.shape[:-1]
         x = obs.reshape(-1, *self.image_shape).astype(jnp.float32) / 255.0
         for i, stride in enumerate((2, 1, 1)):
-            x = nn.relu(Conv(self.filters, 3, stride, name=f"conv_{i}")(x))
+            x = nn.relu(Conv(self.filters, 3, stride, self.conv, name=f"conv_{i}")(x))
         return x.reshape(*batch, -1)
 
 
@@ -112,7 +117,7 @@ def encode(module: nn.Module, obs: jax.Array) -> jax.Array:
     inside `module`'s compact `__call__` (the encoder is its submodule "encoder")."""
     if not module.image_shape:
         return obs
-    return Encoder(tuple(module.image_shape), name="encoder")(obs)
+    return Encoder(tuple(module.image_shape), conv=module.conv, name="encoder")(obs)
 
 
 def make_norm(kind: str, train: bool, name: str) -> nn.Module | None:
@@ -169,6 +174,7 @@ class Actor(nn.Module):
     bf16: bool = False
     obs_norm: bool = False
     image_shape: tuple[int, ...] = ()
+    conv: str = "patches"  # the encoder's `Conv.impl`
 
     @nn.compact
     def __call__(self, obs: jax.Array, train: bool = False, squash: bool = True) -> jax.Array:
@@ -196,6 +202,7 @@ class Critic(nn.Module):
     atoms: int = 0
     bf16: bool = False
     image_shape: tuple[int, ...] = ()
+    conv: str = "patches"  # the encoder's `Conv.impl`
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array, train: bool = False) -> jax.Array:

@@ -97,9 +97,16 @@ def test_the_patch_convolution_equals_lax_conv_and_the_encoder_sizes():
         )
         out = conv.apply({"params": params}, x)
         np.testing.assert_allclose(out, ref + params["bias"], rtol=1e-5, atol=1e-6)
+        xla = networks.Conv(4, 3, stride, impl="xla")  # `conv=xla`: the same parameters, XLA's convolution
+        np.testing.assert_array_equal(xla.apply({"params": params}, x), ref + params["bias"])
     encoder = networks.Encoder((64, 64, 9))
     obs = jnp.zeros((3, 64 * 64 * 9), jnp.uint8)
     assert encoder.apply(encoder.init(jax.random.key(0), obs), obs).shape == (3, 27 * 27 * 32)
+    obs = jax.random.randint(jax.random.key(2), (3, 16 * 16 * 9), 0, 256).astype(jnp.uint8)
+    patches, xla = networks.Encoder((16, 16, 9)), networks.Encoder((16, 16, 9), conv="xla")
+    variables = patches.init(jax.random.key(0), obs)
+    assert jax.tree.structure(variables) == jax.tree.structure(xla.init(jax.random.key(0), obs))
+    np.testing.assert_allclose(patches.apply(variables, obs), xla.apply(variables, obs), rtol=1e-5, atol=1e-6)
 
 
 SMALL = [
@@ -164,6 +171,7 @@ def test_bad_pixel_settings_are_one_line_errors(tmp_path, capsys):
         (dict(obs_norm=True), "obs_norm=True applies to state"),
         (dict(pixel_size=8), "pixel_size=8"),
         (dict(frames=0), "frames=0"),
+        (dict(conv="cudnn"), "conv='cudnn'; choose one of patches, xla"),
     ]:
         with pytest.raises(ConfigError, match=match):
             validate(Config(pixels=True, **bad), hp)

@@ -67,6 +67,8 @@ class DDPGConfig:
     """Matrix products on bfloat16 inputs with float32 accumulation (`networks.Dense`)."""
     image_shape: tuple[int, ...] = ()
     """(H, W, C) of pixel observations (each network then has its own `networks.Encoder`); ()."""
+    conv: str = "patches"
+    """The encoders' convolutions (`networks.Conv.impl`)."""
 
     @classmethod
     def of(cls, cfg: Any) -> DDPGConfig:
@@ -85,6 +87,7 @@ class DDPGConfig:
             v_max=float(cfg.v_max) if cfg.distributional else DDPGConfig.v_max,
             bf16=cfg.bf16,
             image_shape=tuple(getattr(cfg, "image_shape", ())),
+            conv=getattr(cfg, "conv", "patches"),
         )
 
 
@@ -103,12 +106,14 @@ class AgentStatic:
     @property
     def actor(self) -> Actor:
         c = self.config
-        return Actor(self.act_dim, c.actor_hidden, c.norm, bf16=c.bf16, image_shape=c.image_shape)
+        shape = c.image_shape
+        return Actor(self.act_dim, c.actor_hidden, c.norm, bf16=c.bf16, image_shape=shape, conv=c.conv)
 
     @property
     def critic(self) -> Critic:
         c = self.config
-        return Critic(c.critic_hidden, c.norm, atoms=c.num_atoms, bf16=c.bf16, image_shape=c.image_shape)
+        shape = c.image_shape
+        return Critic(c.critic_hidden, c.norm, atoms=c.num_atoms, bf16=c.bf16, image_shape=shape, conv=c.conv)
 
     @property
     def support(self) -> jax.Array:

@@ -15,8 +15,8 @@
 #   SEEDS=0,1 bash experiments/bench/gpu_calls.sh peers_iso                    # #20: cartpole, a process per seed and side, cold then warm, ~450 s
 #   PX_SECONDS=150 bash experiments/bench/gpu_calls.sh pixels_cp pixels_re     # issue #22, pixels to 800 on cartpole and reacher, ~2 × 280 s
 #   RECIPE=num_envs=1024,... bash experiments/bench/gpu_calls.sh peers_cp   # issue #20, ~590 s
-#   bash experiments/bench/gpu_calls.sh conv pixels_grid                       # issue #22: the encoder's im2col vs XLA's convolution; pixel updates fewer / bf16, ~600 s
-#   bash experiments/bench/gpu_calls.sh pixels_grid                            # issue #22: pixel updates fewer / bf16, ~560 s
+#   bash experiments/bench/gpu_calls.sh conv pixels_grid                       # issue #22: the encoder's im2col vs XLA's convolution; pixels with conv=xla, fewer updates, ~600 s
+#   bash experiments/bench/gpu_calls.sh pixels_grid                            # issue #22: pixels with conv=xla or fewer updates, ~560 s
 #   bash experiments/bench/gpu_calls.sh anchors_walker                         # issue #23: walker_walk's anchor alone, ~590 s (hopper_stand's step is ~3× walker's on the CPU: likely too long for one call)
 #   bash experiments/bench/gpu_calls.sh anchors                                # issue #23, ~560 s
 #   bash experiments/bench/gpu_calls.sh table_fast_a                           # issue #23, ~500 s
@@ -136,7 +136,7 @@ for job in "$@"; do
     pixels_grid) timeout 590 python3 -m experiments.bench.recipe --env cartpole_swingup --threshold 800 --seeds 2 --max-seconds 100 --after 1 \
         --candidate "px=pixels=true,replay_capacity=200000" \
         --candidate "px_u4=pixels=true,replay_capacity=200000,updates_per_step=4" \
-        --candidate "px_bf16=pixels=true,replay_capacity=200000,bf16=true" \
+        --candidate "px_xla=pixels=true,replay_capacity=200000,conv=xla" \
         --json $OUT/pixels_grid_cartpole.json 2>&1 | grep -v "^  " | tail -8 ;;
     anchors_walker) # one task a call: session 23's two-task call (8 episodes) compiled in 130 s and ran out of time inside walker's
         timeout 585 python3 -m experiments.bench.planner --tasks walker_walk --episodes 4 --random-episodes 16 --anchors $OUT/anchors \
