@@ -128,3 +128,40 @@ def test_a_checkpoint_saved_mid_run_is_the_carry_of_its_chunk(tmp_path):
     assert len(one) == len(restored)
     for a, b in zip(one, restored, strict=True):
         np.testing.assert_array_equal(np.asarray(data(a)), np.asarray(data(b)))
+
+
+def test_an_interrupt_while_the_chunk_compiles_keeps_the_first_checkpoint(tmp_path, monkeypatch):
+    """Init and the warm-up run, and the first checkpoint is saved (asynchronously), while the chunk
+    may still compile; Ctrl-C in that wait (`Programs.ready`) still lets the save finish: the run
+    resumes from it to the same carry as a run never stopped (CPU)."""
+    from test_train import probe_cfg
+
+    from ddpg_jax.host import programs
+    from ddpg_jax.host.driver import RunSpec, drive
+
+    cfg, hp = probe_cfg(eval_every=128, checkpoint_every=1)
+    hp = type(hp)(**{k: float(v) for k, v in hp._asdict().items()})
+    cfg = dataclasses.replace(cfg, total_steps=256 + 128)
+    build = programs.build
+
+    def interrupted(*args, **kw):
+        def ready():
+            raise KeyboardInterrupt
+
+        return build(*args, **kw)._replace(ready=ready)
+
+    kw = dict(progress=False, plots=False)
+    runs = {name: RunSpec(0, hp, tmp_path / name / "run") for name in ("stopped", "whole")}
+    for spec in runs.values():
+        spec.out.mkdir(parents=True)
+    monkeypatch.setattr(programs, "build", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        drive(cfg, Probe("obs"), [runs["stopped"]], tmp_path / "stopped", **kw)
+    monkeypatch.setattr(programs, "build", build)
+    ckpt = Checkpointer(tmp_path / "stopped")
+    assert sorted(p.name for p in ckpt.directory.iterdir() if p.name.isdigit()) == ["256"]  # whole
+    ckpt.close()
+    _, resumed = drive(cfg, Probe("obs"), [runs["stopped"]], tmp_path / "stopped", resume=True, **kw)
+    _, whole = drive(cfg, Probe("obs"), [runs["whole"]], tmp_path / "whole", **kw)
+    for a, b in zip(jax.tree.leaves(resumed), jax.tree.leaves(whole), strict=True):
+        np.testing.assert_array_equal(np.asarray(data(a)), np.asarray(data(b)))

@@ -327,13 +327,13 @@ def drive(
         # A first checkpoint before any update: a run never ends without one to fall back to.
         ckpt.save(warmup_steps, state, {"chunks_done": 0, "histories": histories})
         timeline["checkpointed"] = time.time()
-    compile_s, timeline["compiled"] = built.ready(), time.time()  # the chunk's compile, if still running
-
-    bar = progress_bar(
-        progress and distributed.is_main(), total=cfg.num_chunks, initial=start_chunk, desc=cfg.env
-    )
     train_s = eval_s = 0.0  # chunks and evaluations; the evaluations' part
-    try:
+    bar = None
+    try:  # from here an error (or Ctrl-C) still lets the checkpoint being written finish
+        compile_s, timeline["compiled"] = built.ready(), time.time()  # the chunk's compile, if still running
+        bar = progress_bar(
+            progress and distributed.is_main(), total=cfg.num_chunks, initial=start_chunk, desc=cfg.env
+        )
         for c in range(start_chunk, cfg.num_chunks):
             t_chunk = time.perf_counter()
             state, metrics = chunk(state, hps)
