@@ -432,3 +432,9 @@ def test_first_run_counts_each_phases_samples_by_frame_and_by_our_caller():
     assert w["set_up"]["innermost"] == [(f"{jax_f} < {ours_f}", 2)]
     assert w["set_up"]["our_caller"] == [("driver.py:drive:263", 2)]
     assert w["init"]["our_caller"] == [("logger.py:__init__:93", 1), ("-", 1)]  # 4.0 is the next phase's
+    assert "warmup" not in w  # a timeline from before init ran while the chunk loaded
+    # since session 23: init compiled first; the warm-up and checkpoint, then the rest of the chunk's load
+    at = {"drive": 1.0, "set_up": 2.0, "init_compiled": 2.5, "initialized": 3.0, "checkpointed": 3.6}
+    w = first_run.windows(samples, {**at, "compiled": 4.5})
+    assert [w[k]["samples"] for k in ("load", "init", "warmup", "wait")] == [0, 0, 2, 1]
+    assert first_run.phases_of({**at, "compiled": 4.5})["init_first_run_s"] == 0.5

@@ -108,7 +108,11 @@ def windows(samples: list, at: dict, top: int = 5) -> dict:
 def phases(out: Path, epoch: float) -> dict:
     """The run's timeline from the process start, and its gaps."""
     timeline = json.loads((out / "summary.json").read_text())["timeline"]
-    at = {k: round(v - epoch, 3) for k, v in timeline.items()}
+    return phases_of({k: round(v - epoch, 3) for k, v in timeline.items()})
+
+
+def phases_of(at: dict) -> dict:
+    """A timeline (seconds from the process start) and its gaps."""
     return {
         "timeline_s": at,
         "load_s": round(at["compiled"] - at["set_up"], 3),  # every program (init's alone: init_compiled)
