@@ -377,6 +377,8 @@ def validate(cfg: Config, hp: HParams) -> None:
         raise ConfigError(f"pixel_size={cfg.pixel_size}; must be in [16, 512]")
     if cfg.pixels and cfg.frames < 1:
         raise ConfigError(f"frames={cfg.frames}; must be >= 1")
+    if cfg.conv != "patches" and not cfg.pixels:
+        raise ConfigError(f"conv={cfg.conv} applies to the pixel encoder: set pixels=true")
     values = {k: np.asarray(v) for k, v in hp._asdict().items()}
     for k, v in values.items():
         if not np.all(np.isfinite(v)):

@@ -175,6 +175,8 @@ def test_bad_pixel_settings_are_one_line_errors(tmp_path, capsys):
     ]:
         with pytest.raises(ConfigError, match=match):
             validate(Config(pixels=True, **bad), hp)
+    with pytest.raises(ConfigError, match="conv=xla applies to the pixel encoder"):
+        validate(Config(conv="xla"), hp)  # a state run has no convolution (nor a key split by it)
     with pytest.raises(ConfigError, match="no MJX physics"):
         driver.make_env(Config(env="brax/inverted_pendulum", pixels=True))
     assert cli.main(["video", str(tmp_path), "--out", str(tmp_path / "v.avi")]) == 2

@@ -128,7 +128,15 @@ def test_the_switch(cache_dir, monkeypatch):
     assert sorted(p.name for p in (cache_dir / "programs").iterdir()) == before
 
 
-def test_a_corrupt_entry_warns_and_is_traced_again(tmp_path, cold, cache_dir, lowerings, capsys):
+def test_a_corrupt_entry_warns_and_is_traced_again(tmp_path, cold, cache_dir, lowerings, capsys, monkeypatch):
+    waits: list[bool] = []  # whether each run's compiles all end before init runs
+
+    class Recorded(programs._Compiler):
+        def __init__(self, workers, wait_all=False):
+            waits.append(wait_all)
+            super().__init__(workers, wait_all)
+
+    monkeypatch.setattr(programs, "_Compiler", Recorded)
     victim = sorted((cache_dir / "programs").glob("*.prog"))[0]
     victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])  # cut short, as by a crash
     second, err = train(tmp_path / "b", capsys)
@@ -140,6 +148,8 @@ def test_a_corrupt_entry_warns_and_is_traced_again(tmp_path, cold, cache_dir, lo
     lowerings.clear()
     train(tmp_path / "c", capsys)
     assert lowerings == []
+    # a program traced: all compiled (XLA autotuning alone) before init runs; all loaded: overlapped
+    assert waits == [True, False]
 
 
 def test_a_task_record_stands_in_for_the_task_until_it_is_used(tmp_path):

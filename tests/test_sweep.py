@@ -299,10 +299,12 @@ def test_sharded_sweep_equals_unsharded(tmp_path):
     assert summary["runs_in_program"] == 3
 
 
-def test_host_memory_counts_the_page_cache_it_can_drop():
-    free = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
-    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    assert 0.9 * free <= memory.host_available_bytes() <= total  # (free pages move between the reads)
+def test_host_memory_counts_the_page_cache_it_can_drop(tmp_path):
+    meminfo = tmp_path / "meminfo"
+    meminfo.write_text("MemTotal: 24000000 kB\nMemFree: 1000000 kB\nMemAvailable: 18000000 kB\n")
+    assert memory.host_available_bytes(str(meminfo)) == 18_000_000 * 1024  # not MemFree's 1 GB
+    free = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")  # no such file: the free pages
+    assert 0.5 * free <= memory.host_available_bytes(str(tmp_path / "none")) <= 2 * free
 
 
 def test_a_train_run_that_cannot_fit_exits_2_before_anything_is_written(capsys, tmp_path, monkeypatch):

@@ -69,11 +69,11 @@ def available_bytes(limit_gb: float | None) -> int:
     return int(0.7 * host_available_bytes())
 
 
-def host_available_bytes() -> int:
+def host_available_bytes(meminfo: str = "/proc/meminfo") -> int:
     """RAM a new allocation can get: Linux's MemAvailable (free pages and the page cache it can
     drop), else the free pages alone."""
     try:
-        with open("/proc/meminfo") as f:
+        with open(meminfo) as f:
             for line in f:
                 if line.startswith("MemAvailable:"):
                     return int(line.split()[1]) * 1024

@@ -1,8 +1,10 @@
 """A run's four compiled programs — init, warm-up, chunk, evaluation — traced once and kept as
 exported programs in the program cache (`host.program_cache`), and compiled by XLA (each in a thread
 of its own as soon as it is traced, while the next one is traced; from XLA's persistent cache when it
-has them). `build` returns once init is compiled: each program waits for its own compile at its first
-call, so init and the warm-up run while the chunk still compiles or loads (`Programs.ready`).
+has them). Loaded from the program cache, `build` returns once init is compiled: each program waits
+for its own compile at its first call, so init and the warm-up run while the chunk still loads from
+XLA's cache (`Programs.ready`); traced, every program is compiled before `build` returns, so that no
+run shares the card with XLA's autotuning.
 
 Each is the trainer's function vmapped over the run axis (named `train.RUN_AXIS`, so that a plug-in
 can take a `lax.cond` branch once for all runs) and jitted, with the carry donated to the warm-up
@@ -89,29 +91,40 @@ def build(
         say(f"{cfg.env}: tracing {', '.join(traced)} for {keys.shape[0]} run(s) × {cfg.num_envs} env(s) …")
     t = time.perf_counter()
     xla = XLACacheEvents()
-    compiler = _Compiler(len(names))
-    for name in names:  # init first: its outputs are the carry's shapes
-        abstract = _abstract(exported["init"]) if name != "init" else None
-        if name not in exported:
-            with _gc_paused():
-                exported[name] = _export(name, trainer, keys, hps, abstract)
-            if name in keyed:
-                cache.store(keyed[name], *exported[name])
-        compiler.submit(_callable(name, exported[name], (keys, hps) if abstract is None else (abstract, hps)))
-    if traced:
-        say(f"{cfg.env}: traced and exported {', '.join(traced)} in {time.perf_counter() - t:.1f} s")
-    waited = time.perf_counter()
-    pending = compiler.results()
-    pending[0].wait()  # init: the carry's first program; the others still compiling
+    # Traced here, the programs are compiled (XLA autotuning the GPU's kernels) before any runs: only
+    # programs from the cache (a warm start) load while init and the warm-up run.
+    compiler = _Compiler(len(names), wait_all=bool(traced))
+    try:
+        for name in names:  # init first: its outputs are the carry's shapes
+            abstract = _abstract(exported["init"]) if name != "init" else None
+            if name not in exported:
+                with _gc_paused():
+                    exported[name] = _export(name, trainer, keys, hps, abstract)
+                if name in keyed:
+                    cache.store(keyed[name], *exported[name])
+            example = (keys, hps) if abstract is None else (abstract, hps)
+            compiler.submit(_callable(name, exported[name], example))
+        if traced:
+            say(f"{cfg.env}: traced and exported {', '.join(traced)} in {time.perf_counter() - t:.1f} s")
+        waited = time.perf_counter()
+        pending = compiler.results()
+        pending[0].wait()  # init: the carry's first program; the others may still be compiling
+    except BaseException:
+        compiler.close(cancel=True)
+        xla.close()
+        raise
 
     @functools.cache
     def ready() -> float:
-        done = max(p.wait() for p in pending)
-        compiler.close()
+        try:
+            done = max(p.wait() for p in pending)
+        finally:
+            compiler.close(cancel=True)
+            counts = xla.close()
         after, device = max(done - waited, 0), jax.devices()[0].device_kind
         say(
             f"{cfg.env}: compiled {', '.join(names)} in {done - t:.1f} s, {after:.1f} s of it after tracing, "
-            f"on {device} (XLA's persistent cache: {xla.close()})"
+            f"on {device} (XLA's persistent cache: {counts})"
         )
         return done - t0
 
@@ -122,14 +135,14 @@ def build(
 class _Compiler:
     """XLA compiles each program in a thread of its own as soon as it is traced, while the next is
     traced: XLA runs outside the GIL, tracing holds it, so only the last program's compile is left
-    once tracing ends — and it goes on while the first programs run. `DDPG_JAX_SERIAL_COMPILE=1`
-    compiles each in turn, in this thread. Compiled code does not depend on either: the same HLO
-    gives the same executable. `DDPG_JAX_WAIT_ALL=1` (a benchmark's baseline) waits for every
-    program before the first runs."""
+    once tracing ends — and, loading from the cache, it goes on while the first programs run.
+    `DDPG_JAX_SERIAL_COMPILE=1` compiles each in turn, in this thread. Compiled code does not depend
+    on either: the same HLO gives the same executable. `wait_all` (and `DDPG_JAX_WAIT_ALL=1`, a
+    benchmark's baseline) waits for every program before the first runs."""
 
-    def __init__(self, workers: int):
+    def __init__(self, workers: int, wait_all: bool = False):
         serial = os.environ.get("DDPG_JAX_SERIAL_COMPILE") == "1"
-        self.wait_all = os.environ.get("DDPG_JAX_WAIT_ALL") == "1"
+        self.wait_all = wait_all or os.environ.get("DDPG_JAX_WAIT_ALL") == "1"
         self.pool = None if serial else ThreadPoolExecutor(max_workers=workers)
         self.pending: list[_Pending] = []
 
@@ -145,9 +158,10 @@ class _Compiler:
                 p.wait()
         return self.pending
 
-    def close(self) -> None:
+    def close(self, cancel: bool = False) -> None:
+        """Shuts the threads down; `cancel`: drop compiles not yet started (on an error), without waiting."""
         if self.pool is not None:
-            self.pool.shutdown(wait=True)
+            self.pool.shutdown(wait=not cancel, cancel_futures=cancel)
 
 
 class _Pending:

@@ -8,7 +8,8 @@ program cache); the others are warm with both. Each run is one chunk after the w
 (`--total-steps 1`). Per run we report
 
 - ``compile_s``: `summary.json`'s compile_seconds (tracing + compiling or cache loading of init,
-  warm-up, chunk and evaluate);
+  warm-up, chunk and evaluate, to the last one's end; since session 23 a warm start runs init, the
+  warm-up and the first checkpoint inside that span, so it is not all waiting);
 - ``first_chunk_s``: wall seconds from the start of compiling to the end of the first chunk and
   its evaluation (`metrics.jsonl`'s charts/wall_seconds);
 - ``start_to_first_chunk_s``: from the process start to that log line being written (the file's

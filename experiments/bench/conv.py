@@ -8,8 +8,8 @@ stride 2 on the first) forward and backward — the gradient of a sum of its fea
 to its parameters, what an update pays per encoder pass — both ways, on the same parameters and
 frames, inside a `lax.scan` of `--iterations` steps as in the training chunk:
 
-- ``im2col``: `networks.Encoder` itself;
-- ``lax_conv``: the same parameters through `lax.conv_general_dilated` (NHWC, HWIO, VALID).
+- ``im2col``: `networks.Encoder` itself (`conv="patches"`, the default);
+- ``lax_conv``: `networks.Encoder(conv="xla")`, the same parameters through `lax.conv_general_dilated`.
 
 Per row: ``ms_per_pass`` (the scan's median wall over `--repeats` timed calls, divided by its
 iterations), ``frames_per_s`` (batch / ms_per_pass), the compile seconds, and ``max_abs_diff``
@@ -30,18 +30,6 @@ import jax.numpy as jnp
 
 from experiments.bench.common import Rows
 from experiments.bench.compile_time import configure_xla
-
-
-def lax_encoder(params, obs, image_shape):
-    """`networks.Encoder`'s function through XLA's convolution, on its parameters."""
-    x = obs.reshape(-1, *image_shape).astype(jnp.float32) / 255.0
-    for i, stride in enumerate((2, 1, 1)):
-        p = params[f"conv_{i}"]
-        x = jax.lax.conv_general_dilated(
-            x, p["kernel"], (stride, stride), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
-        )
-        x = jax.nn.relu(x + p["bias"])
-    return x.reshape(obs.shape[0], -1)
 
 
 def timed_scan(fn, params, frames, iterations: int, repeats: int) -> tuple[float, float]:
@@ -82,7 +70,7 @@ def main(argv=None) -> int:
     from ddpg_jax import networks
 
     shape = (args.size, args.size, 3 * args.frames)
-    encoder = networks.Encoder(shape)
+    encoder, xla = networks.Encoder(shape), networks.Encoder(shape, conv="xla")
     meta = {"device": str(jax.devices()[0].device_kind), "jax": jax.__version__, "image_shape": shape}
     emit = Rows(args.json, meta).emit
     for batch in [int(b) for b in args.batch_sizes.split(",")]:
@@ -91,7 +79,7 @@ def main(argv=None) -> int:
         params = encoder.init(jax.random.key(0), frames)["params"]
         impls = {
             "im2col": lambda q, x: encoder.apply({"params": q}, x),
-            "lax_conv": lambda q, x: lax_encoder(q, x, shape),
+            "lax_conv": lambda q, x: xla.apply({"params": q}, x),
         }
         diff = float(jnp.max(jnp.abs(impls["im2col"](params, frames) - impls["lax_conv"](params, frames))))
         for name, fn in impls.items():
