@@ -6,6 +6,7 @@ splits its run axis into sequential groups that fit, or is refused with a one-li
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 import os
@@ -72,13 +73,10 @@ def available_bytes(limit_gb: float | None) -> int:
 def host_available_bytes(meminfo: str = "/proc/meminfo") -> int:
     """RAM a new allocation can get: Linux's MemAvailable (free pages and the page cache it can
     drop), else the free pages alone."""
-    try:
-        with open(meminfo) as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
+    with contextlib.suppress(OSError), open(meminfo) as f:  # no such file: not Linux
+        for line in f:
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
 
 
