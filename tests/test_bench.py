@@ -67,8 +67,13 @@ def test_conv_tiny_rows_time_both_convolutions_on_the_same_features(tmp_path):
     meta, rows = rows_of(out)
     assert meta["image_shape"] == [16, 16, 9] and [r["impl"] for r in rows] == ["im2col", "lax_conv"]
     for r in rows:  # the encoder's features agree to float32 rounding; the frames/s are batch / time
-        assert r["batch"] == 4 and r["max_abs_diff"] < 1e-5 and r["ms_per_pass"] > 0
+        assert r["batch"] == 4 and r["seeds"] == 1 and r["max_abs_diff"] < 1e-5 and r["ms_per_pass"] > 0
         assert r["frames_per_s"] == pytest.approx(4 / (r["ms_per_pass"] / 1e3))
+    # vmapped over 2 seeds' parameters (a sweep's convolution with batched kernels): both seeds' frames
+    assert conv.main(["--tiny", "--seeds", "2", "--json", str(out)]) == 0
+    for r in rows_of(out)[1]:
+        assert r["seeds"] == 2 and r["max_abs_diff"] < 1e-5
+        assert r["frames_per_s"] == pytest.approx(2 * 4 / (r["ms_per_pass"] / 1e3))
 
 
 def test_memory_tiny_rows(tmp_path, probe_env):
@@ -416,6 +421,20 @@ def test_planner_bench_rows_and_anchors_match_the_planner(tmp_path, monkeypatch)
     assert row["episodes_per_s"] == pytest.approx(3 / row["run_s"]) and row["compile_s"] > 0
     loaded = score.load_anchors([anchors])["linear"]
     assert loaded["planner"]["mean"] == row["planner_mean"] and loaded["random"]["mean"] == row["random_mean"]
+    # --state: a process with no time left plays no segment; the next plays the episodes in segments
+    # of 4 steps to the same returns (float32 sums in another order) and writes the same anchors.
+    state, seg = tmp_path / "state", ["--state", str(tmp_path / "state"), "--segment-steps", "4"]
+    assert planner_bench.main([*argv, *seg, "--max-seconds", "0", "--json", str(js)]) == 0
+    (row,) = json.loads(js.read_text())["rows"]
+    assert row["done_steps"] == 0 and "returns" not in row and not (state / "linear.npz").exists()
+    assert planner_bench.main([*argv, *seg, "--json", str(js), "--anchors", str(tmp_path / "a2")]) == 0
+    (row,) = json.loads(js.read_text())["rows"]
+    assert row["done_steps"] == T and (state / "linear.npz").exists()
+    np.testing.assert_allclose(row["returns"], expected, rtol=1e-6)
+    assert row["ms_per_control_step"] == pytest.approx(row["run_s"] / T * 1e3)
+    again = score.load_anchors([tmp_path / "a2"])["linear"]
+    assert again["planner"]["mean"] == pytest.approx(loaded["planner"]["mean"], rel=1e-6)
+    assert again["random"]["mean"] == loaded["random"]["mean"]
 
 
 def test_first_run_counts_each_phases_samples_by_frame_and_by_our_caller():

@@ -70,6 +70,39 @@ def test_batched_episodes_equal_solo():
     assert np.max(np.abs(np.asarray(wrong) - batched[:-1])) > 0.05, wrong
 
 
+def test_segmented_planning_resumes_across_calls_and_equals_the_whole_episodes(tmp_path):
+    """`plan_segmented`: 12-step episodes of the linear task in segments of 4, one segment a call as
+    if each were a new process (the state file carries the MPC carries and rewards), equal the
+    unsegmented `plan_returns` (sampling MPC, whose keys are the whole episode's; float32 sums in
+    another order: 1e-6); a state file of another run, or a segment that does not divide the
+    episode, is a one-line `ConfigError`."""
+    from test_imagination import linear_env
+
+    env = linear_env(12)
+    settings = costs.PlanSettings(
+        horizon_seconds=5.0, iterations_per_step=0, initial_iterations=0, sampling_iterations=1, samples=16
+    )
+    key, state = jax.random.key(1), tmp_path / "walker.npz"
+    whole = planner.plan_returns(env, EPISODES, key, settings)
+    kw = dict(settings=settings, segment_steps=4, max_segments=1)
+    for call in range(3):
+        returns, timing = planner.plan_segmented(env, EPISODES, key, state, **kw)
+        assert timing["done_steps"] == 4 * (call + 1) and state.exists()
+        assert (returns is None) == (call < 2)
+        with np.load(state) as saved:
+            assert saved["rewards"].shape == (EPISODES, 4 * (call + 1)) and saved["x"].shape == (EPISODES, 3)
+    np.testing.assert_allclose(returns, whole, rtol=1e-6)
+    assert len(np.unique(returns)) == EPISODES
+    # A finished state file returns the episodes again without running a step.
+    again, timing = planner.plan_segmented(env, EPISODES, key, state, **kw)
+    np.testing.assert_array_equal(again, returns)
+    assert timing["compile_seconds"] == 0.0
+    with pytest.raises(ConfigError, match="another planner run"):
+        planner.plan_segmented(env, EPISODES, jax.random.key(2), state, **kw)
+    with pytest.raises(ConfigError, match="segment_steps=5"):
+        planner.plan_segmented(env, EPISODES, key, tmp_path / "b.npz", **dict(kw, segment_steps=5))
+
+
 def test_every_task_setting_names_a_shape_and_sampler_and_the_hopper_shape_by_hand():
     """The table's settings refer only to known shapes and samplers (a typo would surface only on
     the GPU, minutes into an anchors run). The hopper's shape, by hand: −rootz + ½(1 − cos rooty),

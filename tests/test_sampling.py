@@ -138,8 +138,7 @@ def test_sampling_off_is_todays_mpc_and_sampling_escapes_its_local_minimum():
         assert np.all(np.asarray(plain.iterations) == 1)
         # Sampling options without sampling_iterations change nothing (nothing of them is traced).
         off = mpc.mpc(well_dynamics, well_cost, x0, U0, **WELL_MPC, samples=8, key=jax.random.key(0))
-        for f in plain._fields:
-            np.testing.assert_array_equal(getattr(off, f), getattr(plain, f))
+        jax.tree.map(np.testing.assert_array_equal, off, plain)
 
         # Stuck in the shallow well; seeded by 2 MPPI iterations of 32, the deep one, for every key.
         assert abs(float(plain.X[-1, 0]) - 0.786) < 0.01
@@ -161,8 +160,9 @@ def test_sampling_mpc_batch_equals_solo_and_pure_sampling_needs_no_ilqr():
         batch = mpc.mpc(well_dynamics, well_cost, x0, U0, **pure, **WELL_SAMPLER, key=keys)
         for i in range(3):
             solo = mpc.mpc(well_dynamics, well_cost, x0[i], U0, **pure, **WELL_SAMPLER, key=keys[i])
-            for f in solo._fields:
-                np.testing.assert_allclose(getattr(batch, f)[i], getattr(solo, f), rtol=1e-12, atol=1e-14)
+            jax.tree.map(
+                lambda b, o, i=i: np.testing.assert_allclose(b[i], o, rtol=1e-12, atol=1e-14), batch, solo
+            )
         assert np.all(np.asarray(batch.iterations) == 0) and np.all(np.asarray(batch.mu) == 0.0)
         # Every episode, the one starting beyond the shallow well included, ends in the deep one (the
         # executed controls keep some of the samples' noise: no iLQR polishes them).
@@ -170,6 +170,85 @@ def test_sampling_mpc_batch_equals_solo_and_pure_sampling_needs_no_ilqr():
         # One key for the batch is split three ways, as documented.
         again = mpc.mpc(well_dynamics, well_cost, x0, U0, **pure, **WELL_SAMPLER, key=jax.random.key(7))
         np.testing.assert_array_equal(again.U, batch.U)
+
+
+def test_an_episode_in_segments_equals_the_whole_episode_bitwise():
+    """MPC in segments (`resume`, `start`, `episode_steps`): iLQR with a first solve and the sampler,
+    a batch of 3 episodes; the segments' states, controls, costs and regularisers are the whole
+    episode's bit for bit, and the last segment's carry is the whole episode's."""
+    with jax.enable_x64(True):
+        x0 = jnp.asarray([[0.6], [-0.2], [1.5]])
+        keys = jax.random.split(jax.random.key(3), 3)
+        U0 = jnp.zeros((WELL_H, 1))
+        opts = dict(WELL_MPC, **WELL_SAMPLER, key=keys)
+        whole = mpc.mpc(well_dynamics, well_cost, x0, U0, **opts)
+        T, traces = WELL_STEPS, []
+
+        def later(carry, start):  # a resumed segment of 4 steps, `start` traced: one compile for all
+            traces.append(start)
+            return mpc.mpc(
+                well_dynamics,
+                well_cost,
+                None,
+                None,
+                **dict(opts, steps=4),
+                resume=carry,
+                start=start,
+                episode_steps=T,
+            )
+
+        parts = [mpc.mpc(well_dynamics, well_cost, x0, U0, **dict(opts, steps=4), episode_steps=T)]
+        go = jax.jit(later)
+        for a in range(4, T, 4):
+            parts.append(go(parts[-1].carry, a))
+        carry = parts[-1].carry
+        assert len(traces) == 1 and len(parts) == 5
+        for f in ("U", "stage_cost", "plan_cost", "mu", "iterations", "reason"):
+            joined = np.concatenate([np.asarray(getattr(q, f)) for q in parts], axis=1)
+            np.testing.assert_array_equal(joined, getattr(whole, f), err_msg=f)
+        X = np.concatenate(
+            [np.asarray(q.X[:, :-1]) for q in parts] + [np.asarray(parts[-1].X[:, -1:])], axis=1
+        )
+        np.testing.assert_array_equal(X, whole.X)
+        jax.tree.map(np.testing.assert_array_equal, carry, whole.carry)
+        np.testing.assert_array_equal(carry.plan, whole.plan)
+        np.testing.assert_array_equal(carry.x, whole.X[:, -1])
+        # A segment draws the samples of its steps in the episode (seen in sampling alone, whose
+        # controls keep the samples' noise): the same carry resumed as step 4 instead of 3 differs.
+        pure = dict(opts, iterations_per_step=0, initial_iterations=0, steps=3)
+        first = mpc.mpc(well_dynamics, well_cost, x0, U0, **pure, episode_steps=T)
+        on = [
+            mpc.mpc(
+                well_dynamics, well_cost, None, None, **pure, resume=first.carry, start=a, episode_steps=T
+            )
+            for a in (3, 4)
+        ]
+        assert not np.array_equal(np.asarray(on[0].U), np.asarray(on[1].U))
+        # Bad segment arguments are refused.
+        with pytest.raises(ValueError, match="start=3"):
+            mpc.mpc(well_dynamics, well_cost, x0, U0, **dict(opts, steps=3), start=3, episode_steps=T)
+        with pytest.raises(ValueError, match="x0=None"):
+            mpc.mpc(
+                well_dynamics,
+                well_cost,
+                x0,
+                U0,
+                **dict(opts, steps=3),
+                resume=carry,
+                start=3,
+                episode_steps=T,
+            )
+        with pytest.raises(ValueError, match="episode_steps=5"):
+            mpc.mpc(
+                well_dynamics,
+                well_cost,
+                None,
+                None,
+                **dict(opts, steps=3),
+                resume=carry,
+                start=3,
+                episode_steps=5,
+            )
 
 
 def test_sampler_needs_a_key_and_valid_options():

@@ -4,6 +4,8 @@ MPC (`mpc`): one `lax.scan` over control steps; each step warm-starts `ilqr` fro
 shifted by one step (and the previous μ, Δ), runs `iterations_per_step` iterations, applies U[0].
 With `sampling_iterations` > 0 the shifted plan is first improved by that many MPPI or CEM
 iterations (`control.sampling`), which seed the iLQR iterations (0 of them: sampling MPC alone).
+An episode can be run in segments: each returns its `MPCCarry`, from which the next goes on
+(`resume`, `start`, `episode_steps`), the segments together equal to the whole episode.
 """
 
 from __future__ import annotations
@@ -23,6 +25,16 @@ from ddpg_jax.control.sampling import METHODS, improve
 _SHIFT_FILLS = ("last", "zero")
 
 
+class MPCCarry(NamedTuple):
+    """What a closed-loop episode carries from one control step to the next (leading [B] when
+    batched): where a segment of an episode ended, the next segment starts from it (`mpc(resume=)`)."""
+
+    x: jax.Array  # [n] state before the next control
+    plan: jax.Array  # [H, m] the shifted plan, the next solve's warm start
+    mu: jax.Array  # [] iLQR's regulariser for the next solve
+    delta: jax.Array  # [] its growth factor
+
+
 class MPCResult(NamedTuple):
     """Closed-loop MPC episode (leading batch axis [B, ...] when x0 was batched)."""
 
@@ -34,6 +46,7 @@ class MPCResult(NamedTuple):
     iterations: jax.Array  # [steps]  iterations each solve ran
     reason: jax.Array  # [steps]      `Reason` of each solve
     plan: jax.Array  # [H, m]         shifted plan after the last step (warm start to go on)
+    carry: MPCCarry  # the state to go on from: X[-1], plan, μ and Δ after the last step
 
 
 class _Solved(NamedTuple):
@@ -72,6 +85,9 @@ def mpc(
     noise_knots: int = 0,
     sampling_cost: Cost | None = None,
     key: jax.Array | None = None,
+    resume: MPCCarry | None = None,
+    start: int = 0,
+    episode_steps: int | None = None,
     **solver: float | jax.Array,
 ) -> MPCResult:
     """Receding-horizon iLQR: at each control step warm-start from the shifted previous plan, run
@@ -92,6 +108,13 @@ def mpc(
     `split(key, steps)[s]` (from `split(key, steps + 1)[s + 1]` when there is a first solve, whose
     key is the [0] one). With sampling off nothing of it is traced: the episode is exactly the iLQR one.
 
+    Segments: an episode of T control steps can run as segments of `steps` each. The first is a
+    plain call with `episode_steps=T`; each later one passes the previous result's `carry` as
+    `resume` (x0 and U_init are then None: the state and plan come from it, and there is no first
+    solve) and `start`, the control steps already taken. Step s of the episode draws its samples
+    from the same key whatever the segmentation (`split(key, T + first)[first + s]`, first = 1 when
+    `initial_iterations` > 0), so the segments' controls are the whole episode's (bitwise on the CPU).
+
     Args:
       dynamics, cost: the model and cost as for `ilqr`; `t` is the time within the horizon.
       x0: [n] or a batch [B, n] of initial states.
@@ -110,6 +133,12 @@ def mpc(
         gradient, so an indicator reward is fine here.
       key: PRNG key, required with sampling: one key, or [B] keys for a batch of B episodes (one key
         is split B ways; episode i with key i equals its solo run).
+      resume: the `carry` of the episode's previous segment (leaves [B, ...] when batched); None: a
+        fresh start from x0 and U_init.
+      start: control steps of the episode before this segment (> 0 exactly when resuming); may be
+        traced when resuming (one compiled segment for every start).
+      episode_steps: T, the whole episode's control steps (default `start + steps`): the length of
+        the sampler's key schedule; `start + steps` must not exceed it.
       **solver: `ilqr`'s traced options but `delta_init` (cost_tol, grad_tol, mu_init, mu_min,
         mu_max, mu_factor, alphas, accept_ratio), with its defaults.
 
@@ -132,6 +161,20 @@ def mpc(
     ):
         if not isinstance(v, int) or isinstance(v, bool) or v < low:
             raise ValueError(f"{name}={v!r}; expected an int >= {low}")
+    if resume is not None:
+        if x0 is not None or U_init is not None:
+            raise ValueError("with resume, pass x0=None and U_init=None: the state and plan come from it")
+        x0, U_init = resume.x, resume.plan
+    if isinstance(start, int) and not isinstance(start, bool):  # else traced: a resumed segment's
+        if start < 0 or (start > 0) != (resume is not None):
+            raise ValueError(f"start={start!r}; expected 0 for a fresh episode and > 0 when resuming")
+        episode_steps = start + steps if episode_steps is None else episode_steps
+        if not isinstance(episode_steps, int) or episode_steps < start + steps:
+            raise ValueError(
+                f"episode_steps={episode_steps!r}; expected an int >= start + steps = {start + steps}"
+            )
+    elif resume is None or not isinstance(episode_steps, int):
+        raise ValueError("a traced start needs resume and an int episode_steps")
     x0, U_init = jnp.asarray(x0), jnp.asarray(U_init)
     if x0.ndim not in (1, 2):
         raise ValueError(f"x0 must be [n] or [B, n], got shape {x0.shape}")
@@ -178,6 +221,12 @@ def mpc(
             cost if sampling_cost is None else sampling_cost,
         )
         scales = (jnp.asarray(sampling_std, dtype), jnp.asarray(temperature, dtype))
+    # The key schedule is the whole episode's; a segment's step s takes its [first + start + s].
+    first = 1 if initial_iterations > 0 else 0
+    if resume is None:
+        regulariser = (opts.mu_init, opts.delta_init)
+    else:
+        regulariser = (jnp.asarray(resume.mu, dtype), jnp.asarray(resume.delta, dtype))
     run = partial(
         _mpc,
         dynamics,
@@ -188,20 +237,23 @@ def mpc(
         steps=steps,
         iterations_per_step=iterations_per_step,
         plant=plant,
-        initial_iterations=initial_iterations,
+        initial_iterations=0 if resume is not None else initial_iterations,
         shift_fill=shift_fill,
         regularization=regularization,
         qp_iterations=qp_iterations,
         sampler=sampler,
+        schedule=episode_steps + first,
     )
+    offset = jnp.asarray(first + start, jnp.int32)
+    axes = (0, 0 if per_episode else None, 0 if resume is not None else None, None)
     if sampling:
         run = partial(run, scales=scales)
         if batched:
-            return jax.vmap(run, in_axes=(0, 0 if per_episode else None, 0))(x0, U_init, key)
-        return run(x0, U_init, key)
+            return jax.vmap(run, in_axes=(*axes, 0))(x0, U_init, regulariser, offset, key)
+        return run(x0, U_init, regulariser, offset, key)
     if batched:
-        return jax.vmap(run, in_axes=(0, 0 if per_episode else None))(x0, U_init)
-    return run(x0, U_init)
+        return jax.vmap(run, in_axes=axes)(x0, U_init, regulariser, offset)
+    return run(x0, U_init, regulariser, offset)
 
 
 @partial(
@@ -217,6 +269,7 @@ def mpc(
         "regularization",
         "qp_iterations",
         "sampler",
+        "schedule",
     ),
 )
 def _mpc(
@@ -224,6 +277,8 @@ def _mpc(
     cost,
     x0,
     U,
+    regulariser,
+    offset,
     key=None,
     *,
     lower,
@@ -238,9 +293,11 @@ def _mpc(
     qp_iterations,
     sampler=None,
     scales=None,
+    schedule=0,
 ) -> MPCResult:
-    """One MPC episode on checked arguments (x0 [n], U [H, m]; with `sampler` = (iterations,
-    samples, method, elites, knots, cost) and `scales` = (σ, λ), a key [])."""
+    """One MPC episode or segment on checked arguments (x0 [n], U [H, m], `regulariser` (μ, Δ) [];
+    with `sampler` = (iterations, samples, method, elites, knots, cost) and `scales` = (σ, λ), a key
+    [] whose split into `schedule` keys gives this segment's from index `offset` − first on)."""
     if plant is None:
         plant = lambda x, u: dynamics(x, u, jnp.int32(0))
     solve_from = partial(
@@ -308,10 +365,12 @@ def _mpc(
         )
         return (x_next, U_next, mu, delta), out
 
-    init = (x0, U, opts.mu_init, opts.delta_init)
+    init = (x0, U, *regulariser)
     xs = jnp.arange(-first, steps, dtype=jnp.int32)
     if sampler:
-        xs = (xs, jax.random.split(key, steps + first))
-    (xT, plan, _, _), outs = lax.scan(step, init, xs)
+        keys = jax.random.split(key, schedule)
+        xs = (xs, lax.dynamic_slice_in_dim(keys, offset - first, steps + first))
+    (xT, plan, mu, delta), outs = lax.scan(step, init, xs)
     X, U, c, pc, mus, its, reasons = (o[first:] for o in outs)
-    return MPCResult(jnp.concatenate([X, xT[None]]), U, c, pc, mus, its, reasons, plan)
+    carry = MPCCarry(xT, plan, mu, delta)
+    return MPCResult(jnp.concatenate([X, xT[None]]), U, c, pc, mus, its, reasons, plan, carry)

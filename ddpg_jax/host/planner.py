@@ -12,14 +12,19 @@ CEM (`control.sampling`) on the sampler's cost (`costs.sampling_cost`), then by 
 Keys: episode i starts from `model.init(split(key, B)[i])` and samples with `split(fold_in(key, 1),
 B)[i]`, so the initial states do not depend on whether the planner samples.
 
-Public: `plan_returns`, `plan_with_timing`, `compiled_episodes`, `episode_keys`, `initial_states`,
-`random_returns`, `plan_anchors`, `anchor_record`, `write_anchors` (the `plan` command), `describe`,
-`ANCHORS_FORMAT`.
+An episode longer than one process can run (walker and hopper on a GPU call's ten minutes) runs in
+segments that go on across processes (`plan_segmented`, a state file).
+
+Public: `plan_returns`, `plan_with_timing`, `plan_segmented`, `compiled_episodes`, `episode_keys`,
+`initial_states`, `random_returns`, `plan_anchors`, `anchor_record`, `write_anchors` (the `plan`
+command), `describe`, `ANCHORS_FORMAT`.
 """
 
 from __future__ import annotations
 
 import functools
+import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -32,7 +37,7 @@ import numpy as np
 import envs
 from ddpg_jax.config import ConfigError
 from ddpg_jax.control.costs import PlanSettings, sampling_cost, settings_for, task_problem
-from ddpg_jax.control.mpc import mpc
+from ddpg_jax.control.mpc import MPCCarry, mpc
 from ddpg_jax.host.rundir import write_json
 
 ANCHORS_FORMAT = "ddpg-jax/anchors/1"
@@ -47,9 +52,8 @@ def _check(env, episodes: int, steps: int | None) -> int:
     return steps
 
 
-def _episode_fn(env, settings: PlanSettings, steps: int):
-    """(x0 [B, n], keys [B]) -> (returns [B], executed controls [B, steps, m]); pure and jittable.
-    The keys seed the sampler (unused when `settings.sampling_iterations` is 0)."""
+def _problem(env, settings: PlanSettings):
+    """(H, dynamics, cost, plant, the sampler's `mpc` options or {}) of the task's planner."""
     model = env.model
     H = settings.horizon(env.spec.dt)
     dynamics, cost, plant = task_problem(model, settings, H, env.spec.dt)
@@ -65,6 +69,14 @@ def _episode_fn(env, settings: PlanSettings, steps: int):
             "noise_knots": settings.noise_knots,
             "sampling_cost": sampling_cost(model, settings, H, env.spec.dt),
         }
+    return H, dynamics, cost, plant, sampler
+
+
+def _episode_fn(env, settings: PlanSettings, steps: int):
+    """(x0 [B, n], keys [B]) -> (returns [B], executed controls [B, steps, m]); pure and jittable.
+    The keys seed the sampler (unused when `settings.sampling_iterations` is 0)."""
+    model = env.model
+    H, dynamics, cost, plant, sampler = _problem(env, settings)
 
     def run(x0, keys):  # noqa: D401
         res = mpc(
@@ -81,6 +93,32 @@ def _episode_fn(env, settings: PlanSettings, steps: int):
         )
         rewards = jax.vmap(jax.vmap(model.reward))(res.X[:, :-1], res.U)
         return jnp.sum(rewards, axis=-1), res.U
+
+    return run
+
+
+def _segment_fn(env, settings: PlanSettings, steps: int, segment: int, fresh: bool):
+    """One segment of `segment` control steps of `steps`-step episodes: fresh, (x0 [B, n], 0, keys)
+    -> (rewards [B, segment], `MPCCarry`); else (carry, start, keys) -> the same, `start` traced."""
+    model = env.model
+    H, dynamics, cost, plant, sampler = _problem(env, settings)
+
+    def run(state, start, keys):
+        options = dict(
+            horizon=H,
+            steps=segment,
+            iterations_per_step=settings.iterations_per_step,
+            plant=plant,
+            initial_iterations=settings.initial_iterations,
+            episode_steps=steps,
+            **({**sampler, "key": keys} if sampler else {}),
+        )
+        if fresh:
+            U0 = jnp.full((model.act_dim,), settings.initial_control, state.dtype)
+            res = mpc(dynamics, cost, state, U0, **options)
+        else:
+            res = mpc(dynamics, cost, None, None, resume=state, start=start, **options)
+        return jax.vmap(jax.vmap(model.reward))(res.X[:, :-1], res.U), res.carry
 
     return run
 
@@ -133,6 +171,91 @@ def plan_with_timing(env, episodes: int, key: jax.Array, settings: PlanSettings 
     returns, _ = jax.block_until_ready(compiled(x0, sample_keys))
     run_s = time.perf_counter() - t0
     return np.asarray(returns, np.float64), {"compile_seconds": compile_s, "run_seconds": run_s}
+
+
+@functools.cache
+def _compiled_segment(env, settings: PlanSettings, steps: int, segment: int, fresh: bool, shapes):
+    """The compiled `_segment_fn` for `shapes` (of its arguments (state, start, keys)), cached."""
+    return jax.jit(_segment_fn(env, settings, steps, segment, fresh)).lower(*shapes).compile()
+
+
+def _state_meta(env, episodes: int, key, settings: PlanSettings, steps: int, segment: int) -> dict:
+    key_data = np.asarray(jax.random.key_data(key)).tolist()
+    return dict(
+        env=env.spec.name,
+        episodes=episodes,
+        key=key_data,
+        steps=steps,
+        segment_steps=segment,
+        settings=settings.to_json(),
+    )
+
+
+def plan_segmented(
+    env,
+    episodes: int,
+    key: jax.Array,
+    state_path: str | Path,
+    *,
+    settings: PlanSettings | None = None,
+    steps: int | None = None,
+    segment_steps: int = 100,
+    max_seconds: float | None = None,
+    max_segments: int | None = None,
+):
+    """`plan_with_timing` in segments of `segment_steps` control steps, resumable across processes.
+
+    After each segment the episodes' `MPCCarry` and rewards so far are written to `state_path` (an
+    .npz, replaced atomically); a later call with the same task, episodes, key, settings and steps
+    goes on from there (other ones: `ConfigError`). Segments start while less than `max_seconds`
+    (default: no limit) have passed minus the last segment's time, `max_segments` at most. The
+    segments equal the whole episode (`control.mpc`'s segments; sampler keys of the whole episode),
+    so the returns are the unsegmented ones to float32 summation order. Two programs at most: the
+    first segment, and one for all later ones.
+
+    Returns (returns [episodes] when every step is done, else None; {"compile_seconds": this
+    process's, "run_seconds": every process's so far, "done_steps"}).
+    """
+    settings = settings_for(env.spec.name) if settings is None else settings
+    steps = _check(env, episodes, steps)
+    if not isinstance(segment_steps, int) or segment_steps < 1 or steps % segment_steps:
+        raise ConfigError(f"segment_steps={segment_steps!r}; expected an int >= 1 dividing {steps}")
+    path = Path(state_path)
+    meta = _state_meta(env, episodes, key, settings, steps, segment_steps)
+    init_keys, sample_keys = episode_keys(key, episodes)
+    done, rewards, carry, run_s = 0, np.zeros((episodes, 0), np.float32), None, 0.0
+    if path.exists():
+        with np.load(path) as saved:
+            if json.loads(str(saved["meta"])) != meta:
+                raise ConfigError(
+                    f"{path} holds another planner run (task, episodes, key, settings or steps)"
+                )
+            done, run_s, rewards = int(saved["done"]), float(saved["run_seconds"]), saved["rewards"]
+            carry = MPCCarry(*(jnp.asarray(saved[f]) for f in MPCCarry._fields))
+    compile_s, t_begin, last, ran = 0.0, time.perf_counter(), 0.0, 0
+    while done < steps and (max_seconds is None or time.perf_counter() - t_begin + last < max_seconds):
+        if max_segments is not None and ran >= max_segments:
+            break
+        ran += 1
+        fresh = carry is None
+        state = initial_states(env.model)(init_keys) if fresh else carry
+        example = (state, jnp.int32(done), sample_keys)
+        t0 = time.perf_counter()
+        shapes = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), example)
+        compiled = _compiled_segment(env, settings, steps, segment_steps, fresh, shapes)
+        compile_s += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        r, carry = jax.block_until_ready(compiled(*example))
+        last = time.perf_counter() - t0
+        run_s, done = run_s + last, done + segment_steps
+        rewards = np.concatenate([rewards, np.asarray(r)], axis=1)
+        arrays = {f: np.asarray(getattr(carry, f)) for f in MPCCarry._fields}
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, meta=json.dumps(meta), done=done, run_seconds=run_s, rewards=rewards, **arrays)
+        os.replace(tmp, path)
+    timing = {"compile_seconds": compile_s, "run_seconds": run_s, "done_steps": done}
+    returns = np.asarray(jnp.sum(jnp.asarray(rewards), axis=-1), np.float64) if done == steps else None
+    return returns, timing
 
 
 @functools.cache

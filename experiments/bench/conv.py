@@ -11,15 +11,20 @@ frames, inside a `lax.scan` of `--iterations` steps as in the training chunk:
 - ``im2col``: `networks.Encoder` itself (`conv="patches"`, the default);
 - ``lax_conv``: `networks.Encoder(conv="xla")`, the same parameters through `lax.conv_general_dilated`.
 
+With ``--seeds S`` each pass is `jax.vmap` over S sets of parameters and S batches, as in a
+sweep's or the recipe search's vmapped seeds, where XLA's convolution becomes one convolution with
+batched kernels (grouped over the seeds).
+
 Per row: ``ms_per_pass`` (the scan's median wall over `--repeats` timed calls, divided by its
-iterations), ``frames_per_s`` (batch / ms_per_pass), the compile seconds, and ``max_abs_diff``
-between the two features on the first batch (float32 rounding, not bitwise). ``--tiny`` runs CPU
-sizes.
+iterations; all S seeds together), ``frames_per_s`` (S × batch / ms_per_pass), the compile seconds,
+and ``max_abs_diff`` between the two features on the first batch (float32 rounding, not bitwise).
+``--tiny`` runs CPU sizes.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import sys
 import time
@@ -60,6 +65,7 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=3, help="stacked RGB frames (channels 3F)")
     p.add_argument("--iterations", type=int, default=20, help="gradients per timed scan")
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--seeds", type=int, default=1, help="parameter sets vmapped (a sweep's seeds)")
     p.add_argument("--tiny", action="store_true", help="CPU smoke-test sizes")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
@@ -73,13 +79,16 @@ def main(argv=None) -> int:
     encoder, xla = networks.Encoder(shape), networks.Encoder(shape, conv="xla")
     meta = {"device": str(jax.devices()[0].device_kind), "jax": jax.__version__, "image_shape": shape}
     emit = Rows(args.json, meta).emit
+    seeds = args.seeds
     for batch in [int(b) for b in args.batch_sizes.split(",")]:
         key = jax.random.key(batch)
-        frames = jax.random.randint(key, (batch, shape[0] * shape[1] * shape[2]), 0, 256).astype(jnp.uint8)
-        params = encoder.init(jax.random.key(0), frames)["params"]
+        frames = jax.random.randint(key, (seeds, batch, math.prod(shape)), 0, 256).astype(jnp.uint8)
+        params = jax.vmap(lambda k, x=frames[0]: encoder.init(k, x)["params"])(
+            jax.random.split(jax.random.key(0), seeds)
+        )
         impls = {
-            "im2col": lambda q, x: encoder.apply({"params": q}, x),
-            "lax_conv": lambda q, x: xla.apply({"params": q}, x),
+            "im2col": jax.vmap(lambda q, x: encoder.apply({"params": q}, x)),
+            "lax_conv": jax.vmap(lambda q, x: xla.apply({"params": q}, x)),
         }
         diff = float(jnp.max(jnp.abs(impls["im2col"](params, frames) - impls["lax_conv"](params, frames))))
         for name, fn in impls.items():
@@ -88,9 +97,10 @@ def main(argv=None) -> int:
                 {
                     "figure": "conv",
                     "impl": name,
+                    "seeds": seeds,
                     "batch": batch,
                     "ms_per_pass": per * 1e3,
-                    "frames_per_s": batch / per,
+                    "frames_per_s": seeds * batch / per,
                     "compile_s": compile_s,
                     "max_abs_diff": diff,
                 }

@@ -17,7 +17,9 @@
 #   RECIPE=num_envs=1024,... bash experiments/bench/gpu_calls.sh peers_cp   # issue #20, ~590 s
 #   bash experiments/bench/gpu_calls.sh conv pixels_grid                       # issue #22: the encoder's im2col vs XLA's convolution; pixels with conv=xla, fewer updates, ~600 s
 #   bash experiments/bench/gpu_calls.sh pixels_grid                            # issue #22: pixels with conv=xla or fewer updates, ~560 s
+#   bash experiments/bench/gpu_calls.sh conv_seeds pixels_big                  # issue #22: XLA's convolution vmapped over seeds; pixels with fewer, larger updates, ~560 s
 #   bash experiments/bench/gpu_calls.sh anchors_walker                         # issue #23: walker_walk's anchor alone, ~590 s (hopper_stand's step is ~3× walker's on the CPU: likely too long for one call)
+#   TASK=walker_walk bash experiments/bench/gpu_calls.sh anchors_seg           # issue #23: 4 full episodes in 50-step segments across calls, ~590 s a call
 #   bash experiments/bench/gpu_calls.sh anchors                                # issue #23, ~560 s
 #   bash experiments/bench/gpu_calls.sh table_fast_a                           # issue #23, ~500 s
 #   bash experiments/bench/gpu_calls.sh start_ch                               # #19: cheetah cold + warm start, ~200 s
@@ -133,6 +135,12 @@ for job in "$@"; do
       timeout ${PX_TIMEOUT:-560} python3 -m experiments.bench.recipe --env $task --threshold 800 --seeds 2 --max-seconds ${PX_SECONDS:-240} --after 1 \
         --candidate "pixels=pixels=true,replay_capacity=200000" --json $OUT/pixels_$task.json 2>&1 | tail -8 ;;
     conv) timeout 200 python3 -m experiments.bench.conv --batch-sizes 64,256,1024 --json $OUT/conv.json 2>&1 | cut -c1-200 | tail -6 ;;
+    conv_seeds) timeout 200 python3 -m experiments.bench.conv --seeds 2 --batch-sizes 256,1024 --json $OUT/conv_seeds.json 2>&1 | cut -c1-200 | tail -4 ;;
+    pixels_big) # session 24: conv=xla left the pixel run's speed unchanged; the encoder is latency-bound at batch 256
+      timeout 590 python3 -m experiments.bench.recipe --env cartpole_swingup --threshold 800 --seeds 2 --max-seconds 120 --after 1 \
+        --candidate "px_u4b1024=pixels=true,replay_capacity=200000,updates_per_step=4,batch_size=1024" \
+        --candidate "px_u2b2048=pixels=true,replay_capacity=200000,updates_per_step=2,batch_size=2048" \
+        --json $OUT/pixels_big_cartpole.json 2>&1 | grep -v "^  " | tail -8 ;;
     pixels_grid) timeout 590 python3 -m experiments.bench.recipe --env cartpole_swingup --threshold 800 --seeds 2 --max-seconds 100 --after 1 \
         --candidate "px=pixels=true,replay_capacity=200000" \
         --candidate "px_u4=pixels=true,replay_capacity=200000,updates_per_step=4" \
@@ -141,6 +149,12 @@ for job in "$@"; do
     anchors_walker) # one task a call: session 23's two-task call (8 episodes) compiled in 130 s and ran out of time inside walker's
         timeout 585 python3 -m experiments.bench.planner --tasks walker_walk --episodes 4 --random-episodes 16 --anchors $OUT/anchors \
           --json $OUT/planner_walker.json 2>&1 | tail -6 ;;
+    anchors_seg) # #23: walker_walk's or hopper_stand's episodes in 50-step segments, going on from the last call's state:
+      # copy $OUT/planner_state/* back to benchmarks/planner_state/ after each call (TASK=hopper_stand for the hopper)
+      mkdir -p benchmarks/planner_state; t=${TASK:-walker_walk}
+      timeout 585 python3 -m experiments.bench.planner --tasks $t --episodes 4 --random-episodes 16 --state benchmarks/planner_state \
+        --segment-steps 50 --max-seconds 560 --anchors $OUT/anchors --json $OUT/planner_seg_$t.json 2>&1 | tail -4
+      mkdir -p $OUT/planner_state; cp benchmarks/planner_state/$t.npz $OUT/planner_state/ 2>/dev/null ;;
     anchors) timeout 560 python3 -m experiments.bench.planner --tasks reacher_easy,walker_walk,hopper_stand --episodes 8 --anchors $OUT/anchors \
         --json $OUT/planner_sampling.json 2>&1 | tail -12 ;;
     peers_cp) timeout 590 python3 -m experiments.bench.peers --figures brax_sac,ours_score --max-seconds 150 \

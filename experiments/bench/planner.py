@@ -21,6 +21,11 @@ started under the same lock) runs beside it, while the compiles need no lock.
 ``--anchors DIR`` also writes `DIR/<task>.json` in `ddpg-jax plan`'s anchors format (what
 `ddpg-jax score --anchors DIR` reads). ``--tiny`` runs the pendulum for a few steps on a CPU.
 
+Episodes longer than a process may run (walker_walk and hopper_stand in a ten-minute GPU call):
+``--state DIR --segment-steps N --max-seconds S`` plays them in segments of N control steps, each
+saved to DIR/<task>.npz, and goes on from there in the next process (`planner.plan_segmented`);
+the process that ends the episodes writes the row's returns and the anchors.
+
 Settings compared (issue #23): ``--variant TASK:NAME:FIELD=VALUE,...`` (repeatable) plays TASK with
 its `costs.SETTINGS` changed in those `PlanSettings` fields (``TASK:NAME:`` alone: unchanged), one
 row per variant; ``--compare`` plays the variants of `COMPARE` (the iLQR baseline and the sampling
@@ -155,6 +160,9 @@ def main(argv=None) -> int:
     p.add_argument("--lock", type=Path, default=None, help="flock held during each task's timed part")
     p.add_argument("--variant", action="append", default=[], help="TASK:NAME:FIELD=VALUE,... (repeatable)")
     p.add_argument("--compare", action="store_true", help="play the variants of COMPARE")
+    p.add_argument("--state", type=Path, default=None, help="segmented, resumable episodes: DIR/<task>.npz")
+    p.add_argument("--segment-steps", type=int, default=100, help="control steps a segment (with --state)")
+    p.add_argument("--max-seconds", type=float, default=None, help="this process's time (with --state)")
     args = p.parse_args(argv)
     if args.tiny:
         args.tasks = "pendulum_swingup" if args.tasks == p.get_default("tasks") else args.tasks
@@ -196,6 +204,8 @@ def main(argv=None) -> int:
         "seed": args.seed,
     }
     rows = Rows(args.json, meta, hide=("returns", "settings"))
+    if args.state is not None:
+        return segmented(args, envs_, jobs, keys, steps, rows)
     compile_s, randoms, meta["compile_wall_s"] = prepare_all(
         envs_, jobs, args.episodes, args.random_episodes, keys, steps
     )
@@ -274,6 +284,67 @@ def main(argv=None) -> int:
             f"{r['episodes_per_s']:.3f}",
         ]
         print("| " + " | ".join(map(str, cells)) + " |")
+    return 0
+
+
+def segmented(args, envs_, jobs, keys, steps, rows) -> int:
+    """``--state DIR``: each job's episodes in segments of ``--segment-steps``, going on from
+    DIR/<task>.npz where an earlier process stopped, for at most ``--max-seconds`` (compiles
+    included) in this one. A row per job: the steps done so far and their time per control step;
+    once the episodes end, the returns, the random policy's, and (``--anchors``) the anchors file."""
+    import numpy as np
+
+    from ddpg_jax.control import costs
+    from ddpg_jax.host import planner
+    from ddpg_jax.host.rundir import write_json
+
+    args.state.mkdir(parents=True, exist_ok=True)
+    for task, variant, settings in jobs:
+        env, t0 = envs_[task], time.perf_counter()
+        name = task if variant == "default" else f"{task}-{variant}"
+        left = None if args.max_seconds is None else args.max_seconds - (time.perf_counter() - t0)
+        returns, timing = planner.plan_segmented(
+            env,
+            args.episodes,
+            keys[task][0],
+            args.state / f"{name}.npz",
+            settings=settings,
+            steps=steps[task],
+            segment_steps=args.segment_steps,
+            max_seconds=left,
+        )
+        done = timing["done_steps"]
+        row = {
+            "figure": "planner_segmented",
+            "task": task,
+            "variant": variant,
+            "episode_steps": steps[task],
+            "done_steps": done,
+            "episodes": args.episodes,
+            "compile_s": timing["compile_seconds"],
+            "run_s": timing["run_seconds"],
+            "ms_per_control_step": timing["run_seconds"] / max(done, 1) * 1e3,
+            "sampling": _sampling(settings),
+            "settings": settings.to_json(),
+        }
+        if returns is not None:
+            t = time.perf_counter()
+            rand = planner.random_returns(env, args.random_episodes, keys[task][1], steps[task])
+            random_s = time.perf_counter() - t
+            row.update(
+                planner_mean=float(np.mean(returns)),
+                planner_std=float(np.std(returns)),
+                returns=[float(r) for r in returns],
+                random_mean=float(np.mean(rand)),
+                random_s=random_s,
+            )
+            if args.anchors and settings == costs.settings_for(task):
+                record = planner.anchor_record(env, settings, steps[task], returns, timing, rand, random_s)
+                args.anchors.mkdir(parents=True, exist_ok=True)
+                write_json(
+                    args.anchors / f"{task}.json", {"format": planner.ANCHORS_FORMAT, "tasks": {task: record}}
+                )
+        rows.emit(row)
     return 0
 
 
