@@ -3,6 +3,9 @@
     from ddpg_jax import ilqg
     res = ilqg.ilqr(dynamics, cost, x0, U0)     # X [T+1, n], U [T, m], K [T, m, n], k [T, m], cost, …
     ep = ilqg.mpc(dynamics, cost, x0, U_init, horizon=H, steps=S)
+    # an episode of 2S steps in two segments, equal to it whole:
+    a = ilqg.mpc(dynamics, cost, x0, U_init, horizon=H, steps=S, episode_steps=2 * S)
+    b = ilqg.mpc(dynamics, cost, None, None, horizon=H, steps=S, resume=a.carry, start=S, episode_steps=2 * S)
     ctrl = ilqg.tvlg_controller(res)            # u_t ~ N(U_t + K_t (x − X_t), c · Q̃_uu⁻¹)
 
 The code lives in `control.ilqr`, `control.derivatives`, `control.backward`, `control.mpc` and
@@ -19,7 +22,7 @@ from ddpg_jax.control.controller import (
 )
 from ddpg_jax.control.derivatives import Cost, Derivatives, Dynamics, linearize, rollout
 from ddpg_jax.control.ilqr import History, ILQRResult, Reason, ilqr
-from ddpg_jax.control.mpc import MPCResult, mpc
+from ddpg_jax.control.mpc import MPCCarry, MPCResult, mpc
 
 __all__ = [
     "Cost",
@@ -27,6 +30,7 @@ __all__ = [
     "Dynamics",
     "History",
     "ILQRResult",
+    "MPCCarry",
     "MPCResult",
     "Reason",
     "TVLGController",
