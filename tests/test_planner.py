@@ -73,14 +73,14 @@ def test_batched_episodes_equal_solo():
 def test_segmented_planning_resumes_across_calls_and_equals_the_whole_episodes(tmp_path):
     """`plan_segmented`: 12-step episodes of the linear task in segments of 4, one segment a call as
     if each were a new process (the state file carries the MPC carries and rewards), equal the
-    unsegmented `plan_returns` (sampling MPC, whose keys are the whole episode's; float32 sums in
-    another order: 1e-6); a state file of another run, or a segment that does not divide the
-    episode, is a one-line `ConfigError`."""
+    unsegmented `plan_returns` (a sampler, then iLQR with a first solve: keys, μ and Δ carried;
+    float32 sums in another order: 1e-6); a state file of another run or an unreadable one, or a
+    segment that does not divide the episode, is a one-line `ConfigError`."""
     from test_imagination import linear_env
 
     env = linear_env(12)
     settings = costs.PlanSettings(
-        horizon_seconds=5.0, iterations_per_step=0, initial_iterations=0, sampling_iterations=1, samples=16
+        horizon_seconds=5.0, iterations_per_step=1, initial_iterations=2, sampling_iterations=1, samples=16
     )
     key, state = jax.random.key(1), tmp_path / "walker.npz"
     whole = planner.plan_returns(env, EPISODES, key, settings)
@@ -93,10 +93,14 @@ def test_segmented_planning_resumes_across_calls_and_equals_the_whole_episodes(t
             assert saved["rewards"].shape == (EPISODES, 4 * (call + 1)) and saved["x"].shape == (EPISODES, 3)
     np.testing.assert_allclose(returns, whole, rtol=1e-6)
     assert len(np.unique(returns)) == EPISODES
-    # A finished state file returns the episodes again without running a step.
-    again, timing = planner.plan_segmented(env, EPISODES, key, state, **kw)
+    # A finished state file returns the episodes again without running a step; the timings are the
+    # three calls' together.
+    again, timing_again = planner.plan_segmented(env, EPISODES, key, state, **kw)
     np.testing.assert_array_equal(again, returns)
-    assert timing["compile_seconds"] == 0.0
+    assert timing_again == timing and timing["compile_seconds"] > 0.0
+    (tmp_path / "bad.npz").write_bytes(b"not a zip file")
+    with pytest.raises(ConfigError, match="cannot read .*bad.npz"):
+        planner.plan_segmented(env, EPISODES, key, tmp_path / "bad.npz", **kw)
     with pytest.raises(ConfigError, match="another planner run"):
         planner.plan_segmented(env, EPISODES, jax.random.key(2), state, **kw)
     with pytest.raises(ConfigError, match="segment_steps=5"):

@@ -136,7 +136,8 @@ def mpc(
       resume: the `carry` of the episode's previous segment (leaves [B, ...] when batched); None: a
         fresh start from x0 and U_init.
       start: control steps of the episode before this segment (> 0 exactly when resuming); may be
-        traced when resuming (one compiled segment for every start).
+        traced when resuming (one compiled segment for every start), and is then not checked:
+        `start + steps` past `episode_steps` would clamp the key schedule, reusing its last keys.
       episode_steps: T, the whole episode's control steps (default `start + steps`): the length of
         the sampler's key schedule; `start + steps` must not exceed it.
       **solver: `ilqr`'s traced options but `delta_init` (cost_tol, grad_tol, mu_init, mu_min,
@@ -221,7 +222,8 @@ def mpc(
             cost if sampling_cost is None else sampling_cost,
         )
         scales = (jnp.asarray(sampling_std, dtype), jnp.asarray(temperature, dtype))
-    # The key schedule is the whole episode's; a segment's step s takes its [first + start + s].
+    # The key schedule is the whole episode's; a segment's step s takes its [first + start + s]. (With
+    # jax_threefry_partitionable, JAX's default, split(k, n)[i] does not depend on n; without, it does.)
     first = 1 if initial_iterations > 0 else 0
     if resume is None:
         regulariser = (opts.mu_init, opts.delta_init)

@@ -27,6 +27,7 @@ import json
 import os
 import sys
 import time
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -207,14 +208,15 @@ def plan_segmented(
 
     After each segment the episodes' `MPCCarry` and rewards so far are written to `state_path` (an
     .npz, replaced atomically); a later call with the same task, episodes, key, settings and steps
-    goes on from there (other ones: `ConfigError`). Segments start while less than `max_seconds`
-    (default: no limit) have passed minus the last segment's time, `max_segments` at most. The
+    goes on from there (other ones, or an unreadable file: `ConfigError`). A segment starts while
+    less than `max_seconds` (default: no limit) have passed in this call minus the last segment's
+    time (a compile it needs is not foreseen), `max_segments` at most. The
     segments equal the whole episode (`control.mpc`'s segments; sampler keys of the whole episode),
     so the returns are the unsegmented ones to float32 summation order. Two programs at most: the
     first segment, and one for all later ones.
 
-    Returns (returns [episodes] when every step is done, else None; {"compile_seconds": this
-    process's, "run_seconds": every process's so far, "done_steps"}).
+    Returns (returns [episodes] when every step is done, else None; {"compile_seconds",
+    "run_seconds": every process's so far, "done_steps"}).
     """
     settings = settings_for(env.spec.name) if settings is None else settings
     steps = _check(env, episodes, steps)
@@ -223,16 +225,21 @@ def plan_segmented(
     path = Path(state_path)
     meta = _state_meta(env, episodes, key, settings, steps, segment_steps)
     init_keys, sample_keys = episode_keys(key, episodes)
-    done, rewards, carry, run_s = 0, np.zeros((episodes, 0), np.float32), None, 0.0
+    done, rewards, carry, run_s, compile_s = 0, np.zeros((episodes, 0), np.float32), None, 0.0, 0.0
     if path.exists():
-        with np.load(path) as saved:
-            if json.loads(str(saved["meta"])) != meta:
-                raise ConfigError(
-                    f"{path} holds another planner run (task, episodes, key, settings or steps)"
-                )
-            done, run_s, rewards = int(saved["done"]), float(saved["run_seconds"]), saved["rewards"]
-            carry = MPCCarry(*(jnp.asarray(saved[f]) for f in MPCCarry._fields))
-    compile_s, t_begin, last, ran = 0.0, time.perf_counter(), 0.0, 0
+        try:
+            with np.load(path) as saved:
+                same = json.loads(str(saved["meta"])) == meta
+                done, run_s, rewards = int(saved["done"]), float(saved["run_seconds"]), saved["rewards"]
+                compile_s = float(saved["compile_seconds"])
+                carry = MPCCarry(*(jnp.asarray(saved[f]) for f in MPCCarry._fields))
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as err:
+            raise ConfigError(f"cannot read {path} ({err}); remove it to start the episodes over") from None
+        if not same:
+            raise ConfigError(
+                f"{path} holds another planner run (task, episodes, key, settings, steps or segment_steps)"
+            )
+    t_begin, last, ran = time.perf_counter(), 0.0, 0
     while done < steps and (max_seconds is None or time.perf_counter() - t_begin + last < max_seconds):
         if max_segments is not None and ran >= max_segments:
             break
@@ -251,7 +258,8 @@ def plan_segmented(
         rewards = np.concatenate([rewards, np.asarray(r)], axis=1)
         arrays = {f: np.asarray(getattr(carry, f)) for f in MPCCarry._fields}
         tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez(tmp, meta=json.dumps(meta), done=done, run_seconds=run_s, rewards=rewards, **arrays)
+        record = dict(meta=json.dumps(meta), done=done, run_seconds=run_s, compile_seconds=compile_s)
+        np.savez(tmp, **record, rewards=rewards, **arrays)
         os.replace(tmp, path)
     timing = {"compile_seconds": compile_s, "run_seconds": run_s, "done_steps": done}
     returns = np.asarray(jnp.sum(jnp.asarray(rewards), axis=-1), np.float64) if done == steps else None

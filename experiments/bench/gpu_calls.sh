@@ -17,7 +17,7 @@
 #   RECIPE=num_envs=1024,... bash experiments/bench/gpu_calls.sh peers_cp   # issue #20, ~590 s
 #   bash experiments/bench/gpu_calls.sh conv pixels_grid                       # issue #22: the encoder's im2col vs XLA's convolution; pixels with conv=xla, fewer updates, ~600 s
 #   bash experiments/bench/gpu_calls.sh pixels_grid                            # issue #22: pixels with conv=xla or fewer updates, ~560 s
-#   bash experiments/bench/gpu_calls.sh conv_seeds pixels_big                  # issue #22: XLA's convolution vmapped over seeds; pixels with fewer, larger updates, ~560 s
+#   bash experiments/bench/gpu_calls.sh conv_seeds pixels_big                  # issue #22: XLA's convolution vmapped over seeds; pixels with fewer, larger updates, ~600 s
 #   bash experiments/bench/gpu_calls.sh anchors_walker                         # issue #23: walker_walk's anchor alone, ~590 s (hopper_stand's step is ~3× walker's on the CPU: likely too long for one call)
 #   TASK=walker_walk bash experiments/bench/gpu_calls.sh anchors_seg           # issue #23: 4 full episodes in 50-step segments across calls, ~590 s a call
 #   bash experiments/bench/gpu_calls.sh anchors                                # issue #23, ~560 s
@@ -95,7 +95,7 @@ for job in "$@"; do
         --candidate "mid=num_envs=512,updates_per_step=8,batch_size=2048,eval_every=100000" \
         --candidate "big8=num_envs=1024,updates_per_step=8,batch_size=4096,eval_every=150000,critic_hidden=512x512" \
         --json $OUT/recipe_cheetah_big.json 2>&1 | tee $OUT/recipe_ch2.log | grep -v "^  " | tail -8 ;;
-    recipe_ch3) # session 24: warm, SAC 91.0 s vs ours 33.6 s (2.71x); ours needs 2.5x SAC's env steps. Lower discount, fewer updates
+    recipe_ch3) # session 24: warm, SAC 91.0 s vs ours 33.6 s (2.71x); ours needs 2.6-2.9x SAC's env steps. Lower discount, fewer updates
       timeout 590 python3 -m experiments.bench.recipe --env cheetah_run --threshold 600 --max-seconds 60 --max-steps 40000000 \
         --seeds 2 --after 2 \
         --candidate "fast=" \
@@ -157,12 +157,12 @@ for job in "$@"; do
     anchors_walker) # one task a call: session 23's two-task call (8 episodes) compiled in 130 s and ran out of time inside walker's
         timeout 585 python3 -m experiments.bench.planner --tasks walker_walk --episodes 4 --random-episodes 16 --anchors $OUT/anchors \
           --json $OUT/planner_walker.json 2>&1 | tail -6 ;;
-    anchors_seg) # #23: walker_walk's or hopper_stand's episodes in 50-step segments, going on from the last call's state:
-      # copy $OUT/planner_state/* back to benchmarks/planner_state/ after each call (TASK=hopper_stand for the hopper)
-      mkdir -p benchmarks/planner_state; t=${TASK:-walker_walk}
-      timeout 585 python3 -m experiments.bench.planner --tasks $t --episodes 4 --random-episodes 16 --state benchmarks/planner_state \
-        --segment-steps 50 --max-seconds 560 --anchors $OUT/anchors --json $OUT/planner_seg_$t.json 2>&1 | tail -4
-      mkdir -p $OUT/planner_state; cp benchmarks/planner_state/$t.npz $OUT/planner_state/ 2>/dev/null ;;
+    anchors_seg) # #23: walker_walk's or hopper_stand's episodes in 50-step segments, going on from the last call's state
+      # (benchmarks/planner_state/, committed): each segment's state is saved under $OUT as it ends, so a call cut short
+      # keeps it; copy $OUT/planner_state/* back to benchmarks/planner_state/ after each call (TASK=hopper_stand for the hopper)
+      t=${TASK:-walker_walk}; mkdir -p $OUT/planner_state; cp benchmarks/planner_state/$t.npz $OUT/planner_state/ 2>/dev/null
+      timeout 585 python3 -m experiments.bench.planner --tasks $t --episodes 4 --random-episodes 16 --state $OUT/planner_state \
+        --segment-steps 50 --max-seconds 470 --anchors $OUT/anchors --json $OUT/planner_seg_$t.json 2>&1 | tail -4 ;;
     anchors) timeout 560 python3 -m experiments.bench.planner --tasks reacher_easy,walker_walk,hopper_stand --episodes 8 --anchors $OUT/anchors \
         --json $OUT/planner_sampling.json 2>&1 | tail -12 ;;
     peers_cp) timeout 590 python3 -m experiments.bench.peers --figures brax_sac,ours_score --max-seconds 150 \

@@ -289,9 +289,11 @@ def main(argv=None) -> int:
 
 def segmented(args, envs_, jobs, keys, steps, rows) -> int:
     """``--state DIR``: each job's episodes in segments of ``--segment-steps``, going on from
-    DIR/<task>.npz where an earlier process stopped, for at most ``--max-seconds`` (compiles
-    included) in this one. A row per job: the steps done so far and their time per control step;
-    once the episodes end, the returns, the random policy's, and (``--anchors``) the anchors file."""
+    DIR/<task>.npz where an earlier process stopped; a segment starts only while this process has
+    been running less than ``--max-seconds`` minus the last segment's time (the next compile and
+    the random episodes are not foreseen: leave them a margin). ``--lock`` is not used here. A row
+    per job: the steps done so far and their time per control step; once the episodes end, the
+    returns, the random policy's, and (``--anchors``) the anchors file."""
     import numpy as np
 
     from ddpg_jax.control import costs
@@ -299,8 +301,9 @@ def segmented(args, envs_, jobs, keys, steps, rows) -> int:
     from ddpg_jax.host.rundir import write_json
 
     args.state.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
     for task, variant, settings in jobs:
-        env, t0 = envs_[task], time.perf_counter()
+        env = envs_[task]
         name = task if variant == "default" else f"{task}-{variant}"
         left = None if args.max_seconds is None else args.max_seconds - (time.perf_counter() - t0)
         returns, timing = planner.plan_segmented(
