@@ -76,31 +76,19 @@ def _problem(env, settings: PlanSettings):
 def _episode_fn(env, settings: PlanSettings, steps: int):
     """(x0 [B, n], keys [B]) -> (returns [B], executed controls [B, steps, m]); pure and jittable.
     The keys seed the sampler (unused when `settings.sampling_iterations` is 0)."""
-    model = env.model
-    H, dynamics, cost, plant, sampler = _problem(env, settings)
+    segment = _segment_fn(env, settings, steps, steps, fresh=True)
 
     def run(x0, keys):  # noqa: D401
-        res = mpc(
-            dynamics,
-            cost,
-            x0,
-            jnp.full((model.act_dim,), settings.initial_control, x0.dtype),
-            horizon=H,
-            steps=steps,
-            iterations_per_step=settings.iterations_per_step,
-            plant=plant,
-            initial_iterations=settings.initial_iterations,
-            **({**sampler, "key": keys} if sampler else {}),
-        )
-        rewards = jax.vmap(jax.vmap(model.reward))(res.X[:, :-1], res.U)
-        return jnp.sum(rewards, axis=-1), res.U
+        rewards, U, _ = segment(x0, 0, keys)
+        return jnp.sum(rewards, axis=-1), U
 
     return run
 
 
 def _segment_fn(env, settings: PlanSettings, steps: int, segment: int, fresh: bool):
-    """One segment of `segment` control steps of `steps`-step episodes: fresh, (x0 [B, n], 0, keys)
-    -> (rewards [B, segment], `MPCCarry`); else (carry, start, keys) -> the same, `start` traced."""
+    """One segment of `segment` control steps of `steps`-step episodes: fresh, (x0 [B, n], start
+    unused, keys) -> (rewards [B, segment], controls [B, segment, m], `MPCCarry`); else (carry,
+    start, keys) -> the same, `start` traced. A fresh segment of all `steps` is the whole episode."""
     model = env.model
     H, dynamics, cost, plant, sampler = _problem(env, settings)
 
@@ -119,7 +107,7 @@ def _segment_fn(env, settings: PlanSettings, steps: int, segment: int, fresh: bo
             res = mpc(dynamics, cost, state, U0, **options)
         else:
             res = mpc(dynamics, cost, None, None, resume=state, start=start, **options)
-        return jax.vmap(jax.vmap(model.reward))(res.X[:, :-1], res.U), res.carry
+        return jax.vmap(jax.vmap(model.reward))(res.X[:, :-1], res.U), res.U, res.carry
 
     return run
 
@@ -252,7 +240,7 @@ def plan_segmented(
         compiled = _compiled_segment(env, settings, steps, segment_steps, fresh, shapes)
         compile_s += time.perf_counter() - t0
         t0 = time.perf_counter()
-        r, carry = jax.block_until_ready(compiled(*example))
+        r, _, carry = jax.block_until_ready(compiled(*example))
         last = time.perf_counter() - t0
         run_s, done = run_s + last, done + segment_steps
         rewards = np.concatenate([rewards, np.asarray(r)], axis=1)

@@ -177,7 +177,6 @@ def main(argv=None) -> int:
     import envs
     from ddpg_jax.control import costs
     from ddpg_jax.host import planner
-    from ddpg_jax.host.rundir import write_json
 
     variants = [parse_variant(v) for v in ([*COMPARE] if args.compare else []) + args.variant]
     if variants:
@@ -252,11 +251,7 @@ def main(argv=None) -> int:
         rows.emit(row)
         if args.anchors and settings == costs.settings_for(task):
             timing = {"compile_seconds": row["compile_s"], "run_seconds": run_s}
-            record = planner.anchor_record(env, settings, steps[task], returns, timing, rand, random_s)
-            args.anchors.mkdir(parents=True, exist_ok=True)
-            write_json(
-                args.anchors / f"{task}.json", {"format": planner.ANCHORS_FORMAT, "tasks": {task: record}}
-            )
+            write_anchor(args.anchors, task, env, settings, steps[task], returns, timing, rand, random_s)
     head = [
         "task",
         "variant",
@@ -287,6 +282,18 @@ def main(argv=None) -> int:
     return 0
 
 
+def write_anchor(
+    directory: Path, task: str, env, settings, steps: int, returns, timing: dict, rand, random_s: float
+) -> None:
+    """DIR/<task>.json in `ddpg-jax plan`'s anchors format, from the planner's and random returns."""
+    from ddpg_jax.host import planner
+    from ddpg_jax.host.rundir import write_json
+
+    record = planner.anchor_record(env, settings, steps, returns, timing, rand, random_s)
+    directory.mkdir(parents=True, exist_ok=True)
+    write_json(directory / f"{task}.json", {"format": planner.ANCHORS_FORMAT, "tasks": {task: record}})
+
+
 def segmented(args, envs_, jobs, keys, steps, rows) -> int:
     """``--state DIR``: each job's episodes in segments of ``--segment-steps``, going on from
     DIR/<task>.npz where an earlier process stopped; a segment starts only while this process has
@@ -298,7 +305,6 @@ def segmented(args, envs_, jobs, keys, steps, rows) -> int:
 
     from ddpg_jax.control import costs
     from ddpg_jax.host import planner
-    from ddpg_jax.host.rundir import write_json
 
     args.state.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -342,11 +348,7 @@ def segmented(args, envs_, jobs, keys, steps, rows) -> int:
                 random_s=random_s,
             )
             if args.anchors and settings == costs.settings_for(task):
-                record = planner.anchor_record(env, settings, steps[task], returns, timing, rand, random_s)
-                args.anchors.mkdir(parents=True, exist_ok=True)
-                write_json(
-                    args.anchors / f"{task}.json", {"format": planner.ANCHORS_FORMAT, "tasks": {task: record}}
-                )
+                write_anchor(args.anchors, task, env, settings, steps[task], returns, timing, rand, random_s)
         rows.emit(row)
     return 0
 
