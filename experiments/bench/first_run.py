@@ -20,6 +20,10 @@ process (one chunk) over the same cache, filled by a cold run first:
 - ``spans``: JAX's own monitoring events, each with its thread and seconds from the process start:
   every program's trace, lowering and backend compile (from XLA's cache: the cache key, the read,
   the executable's deserialisation and load) and the cache read's own duration;
+- ``serial``: ``spans`` with `DDPG_JAX_SERIAL_COMPILE=1`: every program loaded in turn, in the main
+  thread, before init runs: if the loads take as long in turn as side by side, something in the
+  runtime serialises them (session 26's spans on an H200 hint so: a small compile in another thread
+  waited until init had loaded) and only smaller or fewer executables shorten the loading;
 - ``sample``: the main thread's Python stack sampled every 10 ms; each phase's samples (imports,
   set-up, loading, compiled → initialized) counted by their innermost frames and by the innermost
   frame of this repository that led there.
@@ -45,8 +49,10 @@ from pathlib import Path
 from experiments.bench.common import Rows
 from experiments.bench.compile_time import TINY_SETS, train_argv
 
-MODES = ("plain", "wait_all", "twice", "ops", "prewarm", "sample", "orbax_first", "spans")
+MODES = ("plain", "wait_all", "twice", "ops", "prewarm", "sample", "orbax_first", "spans", "serial")
 MARK = "FIRST_RUN "  # the child's result line
+# the mode a child process runs (other modes: their own); an environment variable sets them apart
+CHILD_MODE = {"cold": "plain", "wait_all": "plain", "serial": "spans"}
 
 
 def probes() -> list[dict]:
@@ -258,8 +264,10 @@ def main(argv=None) -> int:
         env = {**os.environ, "DDPG_JAX_CACHE": str(cache), "FIRST_RUN_EPOCH": repr(time.time())}
         if mode == "wait_all":
             env["DDPG_JAX_WAIT_ALL"] = "1"
+        elif mode == "serial":
+            env["DDPG_JAX_SERIAL_COMPILE"] = "1"
         cmd = [sys.executable, "-m", "experiments.bench.first_run", "--child"]
-        cmd += ["plain" if mode in ("cold", "wait_all") else mode, str(out), *train]
+        cmd += [CHILD_MODE.get(mode, mode), str(out), *train]
         t = time.perf_counter()
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.timeout)
         wall = time.perf_counter() - t
