@@ -22,8 +22,9 @@ process (one chunk) over the same cache, filled by a cold run first:
   the executable's deserialisation and load) and the cache read's own duration;
 - ``serial``: ``spans`` with `DDPG_JAX_SERIAL_COMPILE=1`: every program loaded in turn, in the main
   thread, before init runs: if the loads take as long in turn as side by side, something in the
-  runtime serialises them (session 26's spans on an H200 hint so: a small compile in another thread
-  waited until init had loaded) and only smaller or fewer executables shorten the loading;
+  runtime serialises them (session 26's spans on an H200 hint so on cheetah: a small compile in
+  another thread began only shortly before init's load ended) and only smaller or fewer executables
+  shorten the loading;
 - ``sample``: the main thread's Python stack sampled every 10 ms; each phase's samples (imports,
   set-up, loading, compiled → initialized) counted by their innermost frames and by the innermost
   frame of this repository that led there.
