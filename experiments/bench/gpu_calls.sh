@@ -21,6 +21,7 @@
 #   bash experiments/bench/gpu_calls.sh anchors_walker                         # issue #23: walker_walk's anchor alone, ~590 s (hopper_stand's step is ~3× walker's on the CPU: likely too long for one call)
 #   TASK=walker_walk bash experiments/bench/gpu_calls.sh anchors_seg           # issue #23: 4 full episodes in 50-step segments across calls, ~590 s a call
 #   TASK=hopper_stand EPISODES=2 SEGMENT=20 bash experiments/bench/gpu_calls.sh anchors_seg  # #23: the hopper's 2 episodes, begun on the CPU
+#   TASK=hopper_stand EPISODES=2 SEGMENT=20 VARIANT=hopper_stand:wide:horizon_seconds=0.8,sampling_std=1.0 bash experiments/bench/gpu_calls.sh anchors_seg  # #23: a wider, longer search from the reset (session 26 probed it on the CPU from the default settings' step 160)
 #   bash experiments/bench/gpu_calls.sh anchors                                # issue #23, ~560 s
 #   bash experiments/bench/gpu_calls.sh table_fast_a                           # issue #23, ~500 s
 #   bash experiments/bench/gpu_calls.sh start_ch                               # #19: cheetah cold + warm start, ~200 s
@@ -166,10 +167,13 @@ for job in "$@"; do
     anchors_seg) # #23: walker_walk's or hopper_stand's episodes in 50-step segments, going on from the last call's state
       # (benchmarks/planner_state/, committed): each segment's state is saved under $OUT as it ends, so a call cut short
       # keeps it; copy $OUT/planner_state/* back to benchmarks/planner_state/ after each call (TASK=hopper_stand for the hopper)
-      t=${TASK:-walker_walk}; mkdir -p $OUT/planner_state; cp benchmarks/planner_state/$t.npz $OUT/planner_state/ 2>/dev/null
+      # VARIANT=TASK:NAME:FIELD=VALUE,... plays those settings instead, in their own state file (TASK-NAME.npz)
+      t=${TASK:-walker_walk}; n=$t${VARIANT:+-$(echo "$VARIANT" | cut -d: -f2)}
+      mkdir -p $OUT/planner_state; cp benchmarks/planner_state/$n.npz $OUT/planner_state/ 2>/dev/null
       # EPISODES and SEGMENT must be the state's: hopper_stand's, begun on the CPU in session 25, is EPISODES=2 SEGMENT=20
       timeout 585 python3 -m experiments.bench.planner --tasks $t --episodes ${EPISODES:-4} --random-episodes 16 --state $OUT/planner_state \
-        --segment-steps ${SEGMENT:-50} --max-seconds 470 --anchors $OUT/anchors --json $OUT/planner_seg_$t.json 2>&1 | tail -4 ;;
+        --segment-steps ${SEGMENT:-50} --max-seconds 470 --anchors $OUT/anchors ${VARIANT:+--variant "$VARIANT"} \
+        --json $OUT/planner_seg_$n.json 2>&1 | tail -4 ;;
     anchors) timeout 560 python3 -m experiments.bench.planner --tasks reacher_easy,walker_walk,hopper_stand --episodes 8 --anchors $OUT/anchors \
         --json $OUT/planner_sampling.json 2>&1 | tail -12 ;;
     peers_cp) timeout 590 python3 -m experiments.bench.peers --figures brax_sac,ours_score --max-seconds 150 \
