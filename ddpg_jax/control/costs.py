@@ -247,8 +247,12 @@ SETTINGS: dict[str, PlanSettings] = {
     ),
     # hopper_stand's reward is an indicator of standing height: over 100 steps −reward alone ranked
     # nothing (return 0.0). Shaped by the torso's height and tilt (`_hopper_shape`), reward added.
+    # With the walker's search (0.4 s, σ 0.5) both of 2 episodes lay still on the floor (rootz −0.87)
+    # and scored 0 over their first 160 steps; from there, a search twice as long and wider (0.8 s,
+    # σ 1.0) stood both up within 42 steps and kept them up, ~0.9 reward a step, to step 240 where
+    # the probe stopped (benchmarks/planner_sampling_cpu.md, session 26).
     "hopper_stand": PlanSettings(
-        horizon_seconds=0.4,
+        horizon_seconds=0.8,
         iterations_per_step=0,
         initial_iterations=0,
         reward_weight=0.0,
@@ -258,7 +262,7 @@ SETTINGS: dict[str, PlanSettings] = {
         control_weight=0.01,
         sampling_iterations=3,
         samples=64,
-        sampling_std=0.5,
+        sampling_std=1.0,
         sampling_method="cem",
         elites=8,
         noise_knots=4,

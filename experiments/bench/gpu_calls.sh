@@ -20,8 +20,8 @@
 #   bash experiments/bench/gpu_calls.sh conv_seeds pixels_big                  # issue #22: XLA's convolution vmapped over seeds; pixels with fewer, larger updates, ~600 s
 #   bash experiments/bench/gpu_calls.sh anchors_walker                         # issue #23: walker_walk's anchor alone, ~590 s (hopper_stand's step is ~3× walker's on the CPU: likely too long for one call)
 #   TASK=walker_walk bash experiments/bench/gpu_calls.sh anchors_seg           # issue #23: 4 full episodes in 50-step segments across calls, ~590 s a call
-#   TASK=hopper_stand EPISODES=2 SEGMENT=20 bash experiments/bench/gpu_calls.sh anchors_seg  # #23: the hopper's 2 episodes, begun on the CPU
-#   TASK=hopper_stand EPISODES=2 SEGMENT=20 VARIANT=hopper_stand:wide:horizon_seconds=0.8,sampling_std=1.0 bash experiments/bench/gpu_calls.sh anchors_seg  # #23: a wider, longer search from the reset (session 26 probed it on the CPU from the default settings' step 160)
+#   TASK=hopper_stand EPISODES=2 SEGMENT=20 bash experiments/bench/gpu_calls.sh anchors_seg  # #23: the hopper's 2 episodes with session 26's settings (0.8 s, σ 1.0), from the reset
+#   TASK=hopper_stand EPISODES=2 SEGMENT=20 VARIANT=hopper_stand:NAME:FIELD=VALUE,... bash experiments/bench/gpu_calls.sh anchors_seg  # #23: other settings, in a state file of their own (no anchor written)
 #   bash experiments/bench/gpu_calls.sh anchors                                # issue #23, ~560 s
 #   bash experiments/bench/gpu_calls.sh table_fast_a                           # issue #23, ~500 s
 #   bash experiments/bench/gpu_calls.sh start_ch                               # #19: cheetah cold + warm start, ~200 s
@@ -170,7 +170,7 @@ for job in "$@"; do
       # VARIANT=TASK:NAME:FIELD=VALUE,... plays those settings instead, in their own state file (TASK-NAME.npz)
       t=${TASK:-walker_walk}; n=$t${VARIANT:+-$(echo "$VARIANT" | cut -d: -f2)}
       mkdir -p $OUT/planner_state; cp benchmarks/planner_state/$n.npz $OUT/planner_state/ 2>/dev/null
-      # EPISODES and SEGMENT must be the state's: hopper_stand's, begun on the CPU in session 25, is EPISODES=2 SEGMENT=20
+      # EPISODES and SEGMENT must be the state's (hopper_stand: EPISODES=2 SEGMENT=20, as its settings changed in session 26 it starts over)
       timeout 585 python3 -m experiments.bench.planner --tasks $t --episodes ${EPISODES:-4} --random-episodes 16 --state $OUT/planner_state \
         --segment-steps ${SEGMENT:-50} --max-seconds 470 --anchors $OUT/anchors ${VARIANT:+--variant "$VARIANT"} \
         --json $OUT/planner_seg_$n.json 2>&1 | tail -4 ;;
