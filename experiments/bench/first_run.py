@@ -52,8 +52,12 @@ from experiments.bench.compile_time import TINY_SETS, train_argv
 
 MODES = ("plain", "wait_all", "twice", "ops", "prewarm", "sample", "orbax_first", "spans", "serial")
 MARK = "FIRST_RUN "  # the child's result line
-# the mode a child process runs (other modes: their own); an environment variable sets them apart
-CHILD_MODE = {"cold": "plain", "wait_all": "plain", "serial": "spans"}
+# modes whose child process runs another mode's code under an environment variable: (child mode, env)
+AS_CHILD = {
+    "cold": ("plain", {}),
+    "wait_all": ("plain", {"DDPG_JAX_WAIT_ALL": "1"}),
+    "serial": ("spans", {"DDPG_JAX_SERIAL_COMPILE": "1"}),
+}
 
 
 def probes() -> list[dict]:
@@ -262,13 +266,9 @@ def main(argv=None) -> int:
     emit = Rows(args.json, {"env": args.env, "set": sets, "python": sys.version.split()[0]}).emit
     train = [*train_argv(args, sets, out), "--total-steps", "1"]
     for mode in ["cold", *modes]:
-        env = {**os.environ, "DDPG_JAX_CACHE": str(cache), "FIRST_RUN_EPOCH": repr(time.time())}
-        if mode == "wait_all":
-            env["DDPG_JAX_WAIT_ALL"] = "1"
-        elif mode == "serial":
-            env["DDPG_JAX_SERIAL_COMPILE"] = "1"
-        cmd = [sys.executable, "-m", "experiments.bench.first_run", "--child"]
-        cmd += [CHILD_MODE.get(mode, mode), str(out), *train]
+        child_mode, extra = AS_CHILD.get(mode, (mode, {}))
+        env = {**os.environ, "DDPG_JAX_CACHE": str(cache), "FIRST_RUN_EPOCH": repr(time.time()), **extra}
+        cmd = [sys.executable, "-m", "experiments.bench.first_run", "--child", child_mode, str(out), *train]
         t = time.perf_counter()
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.timeout)
         wall = time.perf_counter() - t
