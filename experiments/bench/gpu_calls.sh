@@ -40,7 +40,7 @@
 #   OURS_SET=eval_inline=off SEEDS=2 bash experiments/bench/gpu_calls.sh peers_iso  # #20: cartpole's third seed per process, as seeds 0-1 ran, ~250 s
 #   bash experiments/bench/gpu_calls.sh first_run6 conv_seeds                 # #19: orbax imported in a thread vs up front, both tasks; #22: the encoder vmapped, ~400 s
 #   bash experiments/bench/gpu_calls.sh first_run_spans                        # #19 (ran, session 26, H200): JAX's spans of the warm start's loading, both tasks, ~200 s
-#   bash experiments/bench/gpu_calls.sh first_run_serial                       # #19: the programs loaded in turn vs side by side (does the runtime serialise the loads?), both tasks, ~300 s on a slow host
+#   bash experiments/bench/gpu_calls.sh first_run_serial                       # #19: the programs loaded in turn vs side by side (does the runtime serialise the loads?), both tasks, then the XLA entries' sizes and decompression (carry .whl-zstd too), ~300 s on a slow host
 #   bash experiments/bench/gpu_calls.sh profile_ch profile_cp                  # #20: where the chunk's device time goes (busy fraction, kernels by kind), ~500 s on a slow host (session 26: profile_ch ran out of its 150 s on one); profile_px alone
 #   bash experiments/bench/gpu_calls.sh recipe_ch3                             # #20 (ran, session 25, before fast took gamma 0.97 on cheetah): gamma 0.97 and 6 updates a step vs fast, 2 seeds, ~450 s
 #   bash experiments/bench/gpu_calls.sh recipe_ch2                             # #20: cheetah, few large updates at 512-1 024 envs, 2 seeds, ~450 s
@@ -223,7 +223,11 @@ PY
         timeout 230 python3 -m experiments.bench.first_run --env $t --modes spans,serial,spans,serial \
           --json $OUT/first_run_serial_$t.json > $OUT/first_run_serial_$t.log 2>&1; tail -c 200 $OUT/first_run_serial_$t.log | tail -1 | cut -c1-200
         python3 -m experiments.bench.first_run --summarise $OUT/first_run_serial_$t.json
-      done ;;
+      done
+      # what those starts read: each XLA entry's size, zlib's decompression, and zstd's (.whl-zstd carried)
+      python3 -m pip install -q --no-index --no-deps --target /tmp/zstd .whl-zstd/*.whl 2>/dev/null
+      PYTHONPATH=$PYTHONPATH:/tmp/zstd timeout 60 python3 -m experiments.bench.xla_cache_entries /tmp/ddpg-first-run-*/cache \
+        --top 4 --json $OUT/xla_cache_entries.json ;;
     profile_ch) timeout 280 python3 -m experiments.bench.device_profile --env cheetah_run --chunks 3 --json $OUT/profile_cheetah.json 2>&1 | grep -v '^{' | tail -18 ;;
     profile_cp) timeout 200 python3 -m experiments.bench.device_profile --env cartpole_swingup --chunks 3 --json $OUT/profile_cartpole.json 2>&1 | grep -v '^{' | tail -18 ;;
     profile_px) timeout 200 python3 -m experiments.bench.device_profile --env cartpole_swingup --runs 2 --chunks 2 \
