@@ -373,7 +373,14 @@ def all_finite(tree: Any) -> jax.Array:
 
 
 def evaluate_policy(
-    env: Any, agent: Agent, agent_state: Any, key: jax.Array, episodes: int, hp: HParams, episode_length: int
+    env: Any,
+    agent: Agent,
+    agent_state: Any,
+    key: jax.Array,
+    episodes: int,
+    hp: HParams,
+    episode_length: int,
+    record: bool = False,
 ) -> Metrics:
     """Run `episodes` episodes of the deterministic policy on fresh eval envs, all in parallel.
 
@@ -381,7 +388,9 @@ def evaluate_policy(
       eval/episodic_return: [] mean undiscounted return,
       eval/returns: [episodes] each episode's undiscounted return,
       eval/discounted_returns: [episodes] Σ γ^t r_t from the first state,
-      eval/q_initial: [episodes] the critic's Q(s_0, μ(s_0)) — DDPG Fig. 3 compares it to the above.
+      eval/q_initial: [episodes] the critic's Q(s_0, μ(s_0)) — DDPG Fig. 3 compares it to the above,
+      eval/physics: [episodes, T, ...] with `record`: the physics state each action was taken in
+        (`EnvState.physics`; what `ddpg-jax video` draws). Training never records.
     """
     reset_envs, step_envs = envs.batched(env)
     states = reset_envs(jax.random.split(key, episodes))
@@ -390,21 +399,25 @@ def evaluate_policy(
     def one(carry, t):
         states, alive, ret, disc = carry
         action = agent.policy(agent_state, states.obs)
+        seen = states.physics if record else None
         states = step_envs(states, action)
         ret = ret + alive * states.reward
         disc = disc + alive * (hp.gamma**t) * states.reward
         alive = alive * (1.0 - (states.terminated | states.truncated).astype(jnp.float32))
-        return (states, alive, ret, disc), None
+        return (states, alive, ret, disc), seen
 
     # The carry is derived from `states` so that, under the host's vmap over runs, it is batched
     # from the start: scan's batching rule then batches the body (the physics) once, not twice.
     zeros = jnp.zeros_like(states.reward, jnp.float32)
-    (_, _, ret, disc), _ = jax.lax.scan(
+    (_, _, ret, disc), seen = jax.lax.scan(
         one, (states, zeros + 1.0, zeros, zeros), jnp.arange(episode_length, dtype=jnp.float32)
     )
-    return {
+    metrics = {
         "eval/episodic_return": jnp.mean(ret),
         "eval/returns": ret,
         "eval/discounted_returns": disc,
         "eval/q_initial": q0,
     }
+    if record:
+        metrics["eval/physics"] = jnp.swapaxes(seen, 0, 1)  # [T, episodes, ...] -> [episodes, T, ...]
+    return metrics

@@ -151,16 +151,22 @@ def test_a_pixel_run_resumes_bitwise_evaluates_and_makes_videos(tmp_path, capsys
     assert cli.main(["report", str(part), "--no-plots"]) == 0
     assert "[video.mp4](video.mp4)" in (part / "report.md").read_text()
     gif = tmp_path / "policy.gif"
-    # the episode of the MP4 again (its rollout program comes from XLA's cache), drawn at 32x32
-    assert cli.main(["video", str(part), "--out", str(gif), "--episodes", "1", "--size", "32"]) == 0
+    # the three episodes eval scored (its recording program comes from XLA's cache), drawn at 32x32
+    capsys.readouterr()
+    args = ["--out", str(gif), "--episodes", "3", "--seed", "12345", "--size", "32"]
+    assert cli.main(["video", str(part), *args]) == 0
+    line = capsys.readouterr().out
+    assert "3 episode(s)" in line and "180 frames of 32×32 at 50 fps" in line
+    drawn = [float(r) for r in line.split("(return ")[1].split(")")[0].split(", ")]
+    assert abs(np.mean(drawn) - result["mean"]) <= 0.05 + 1e-6  # the returns it prints to 0.1
     from PIL import Image
 
-    with Image.open(gif) as image:  # 60 frames of 20 ms (Pillow merges equal neighbours' durations)
+    with Image.open(gif) as image:  # 180 frames of 20 ms (Pillow merges equal neighbours' durations)
         durations = []
         for i in range(image.n_frames):
             image.seek(i)
             durations.append(image.info["duration"])
-        assert image.size == (32, 32) and sum(durations) == 60 * 20 and image.n_frames > 50
+        assert image.size == (32, 32) and sum(durations) == 180 * 20 and image.n_frames > 150
         assert len(np.unique(np.asarray(image.convert("RGB")).reshape(-1, 3), axis=0)) > 2  # not blank
 
 

@@ -30,18 +30,20 @@ class EvalArgs:
     seed: int = 12345
     """Seed of the evaluation episodes' initial states."""
     video: bool = False
-    """Also write DIR/video.mp4: one greedy episode, rendered at 256×256 (`ddpg-jax video`)."""
+    """Also write DIR/video.mp4: the first of these episodes, rendered at 256×256 (`ddpg-jax video`)."""
 
 
 def cmd_eval(args: EvalArgs) -> int:
-    result = evaluate.evaluate_run(args.dir, args.episodes, args.seed)
+    if args.video:
+        video.renderable(args.dir)  # a task that cannot be drawn is refused before anything compiles
+    result = evaluate.evaluate_run(args.dir, args.episodes, args.seed, record=args.video)
     mean, std, n = result["mean"], result["std"], result["episodes"]
     print(
         f"checkpoint at env step {result['checkpoint_step']}: return {mean:.1f} ± {std:.1f} over {n} episodes"
     )
-    print(json.dumps({k: v for k, v in result.items() if k != "returns"}))
+    print(json.dumps({k: v for k, v in result.items() if k not in ("returns", "physics")}))
     if args.video:
-        print(video.describe(video.make_video(args.dir, Path(args.dir) / "video.mp4", seed=args.seed)))
+        print(video.describe(video.make_video(args.dir, Path(args.dir) / "video.mp4", evaluation=result)))
     return 0
 
 
@@ -58,7 +60,7 @@ class VideoArgs:
     size: int = 256
     """Height and width of the frames."""
     seed: int = 0
-    """Seed of the episodes' initial states."""
+    """Seed of the episodes' initial states: with `eval`'s seed (12345) and --episodes, eval's episodes."""
 
 
 def cmd_video(args: VideoArgs) -> int:

@@ -20,8 +20,12 @@ from ddpg_jax.host.policy import load_policy
 from ddpg_jax.train import episode_length, evaluate_policy
 
 
-def evaluate_run(run_dir: str | Path, episodes: int, seed: int) -> dict:
-    """Returns the checkpoint step and the per-episode undiscounted returns of the greedy policy."""
+def evaluate_run(run_dir: str | Path, episodes: int, seed: int, *, record: bool = False) -> dict:
+    """Returns the checkpoint step and the per-episode undiscounted returns of the greedy policy.
+
+    With `record`, also "physics": the physics states the episodes acted in, [episodes, T, ...]
+    (numpy; `evaluate_policy`'s eval/physics), which `video` draws: a video of an evaluation is the
+    evaluation's own episodes, from the same compiled program."""
     run_dir = Path(run_dir)
     if episodes < 1:
         raise ConfigError(f"--episodes={episodes}; must be >= 1")
@@ -31,10 +35,10 @@ def evaluate_run(run_dir: str | Path, episodes: int, seed: int) -> dict:
     rec = policy.record
     length = episode_length(rec.cfg, env)
     hp = rec.hp.as_arrays()
-    run = jax.jit(lambda a, k: evaluate_policy(env, policy.agent, a, k, episodes, hp, length))
+    run = jax.jit(lambda a, k: evaluate_policy(env, policy.agent, a, k, episodes, hp, length, record))
     out = jax.device_get(run(policy.state, jax.random.key(seed)))
     returns = np.asarray(out["eval/returns"], float)
-    return {
+    result = {
         "dir": str(run_dir),
         "checkpoint_step": policy.step,
         "episodes": episodes,
@@ -42,3 +46,6 @@ def evaluate_run(run_dir: str | Path, episodes: int, seed: int) -> dict:
         "std": float(returns.std()),
         "returns": returns.tolist(),
     }
+    if record:
+        result["physics"] = np.asarray(out["eval/physics"])
+    return result

@@ -7,10 +7,12 @@ or not, and the task states it visits are drawn with the renderer the pixel obse
 
     frames [N·T', S, S, 3] uint8    N episodes of T' = T (state) or T·F (pixels) control steps
 
-Episodes run together (vmapped) in one compiled scan; frames are drawn in compiled batches. The
-frame rate is the task's control rate, with frames dropped evenly where that exceeds `MAX_FPS`
-(viewers slow down faster GIFs). MP4 goes through the ffmpeg that `imageio-ffmpeg` ships; GIF
-through Pillow.
+The episodes are an evaluation's (`evaluate.evaluate_run(..., record=True)`: `ddpg-jax eval`'s
+rollout, recording the physics states), so `eval --video` draws the first episode it scored, from
+its own compiled program, and `video --episodes N --seed S` the episodes of `eval --episodes N
+--seed S`. Frames are drawn in compiled batches. The frame rate is the task's
+control rate, with frames dropped evenly where that exceeds `MAX_FPS` (viewers slow down faster
+GIFs). MP4 goes through the ffmpeg that `imageio-ffmpeg` ships; GIF through Pillow.
 """
 
 from __future__ import annotations
@@ -24,10 +26,8 @@ import numpy as np
 
 import envs
 from ddpg_jax.config import ConfigError
-from ddpg_jax.host import driver, rundir
+from ddpg_jax.host import driver, evaluate, rundir
 from ddpg_jax.host.checkpoint import locate
-from ddpg_jax.host.policy import load_policy
-from ddpg_jax.train import episode_length
 
 MAX_FPS = 50
 _DRAW_BATCH = 64  # frames drawn per compiled call
@@ -41,35 +41,19 @@ def check_out(out: str | Path) -> Path:
     return out
 
 
-def rollout_states(run_dir: str | Path, episodes: int, seed: int) -> tuple[np.ndarray, object, float]:
-    """The task states the greedy policy visits: ([N, T', n] float, the task's Env, seconds per frame).
+def renderable(run_dir: str | Path) -> tuple[object, int, float]:
+    """What draws a run's episodes: (the task's Env, task states per step F, seconds per frame).
 
-    T' counts control steps of the task (F per step of a pixel run); n is the task's state size."""
-    if episodes < 1:
-        raise ConfigError(f"--episodes={episodes}; must be >= 1")
+    Raises ConfigError, before anything compiles, for a directory without a checkpoint or a task
+    without MJX physics to draw (a Brax task). F is the pixel run's frame stack (1 for a state run)."""
     _, records, index = locate(Path(run_dir))  # refuses a directory without a checkpoint
     cfg = records[index].cfg
     env = driver.make_env(cfg)
     task = envs.make(cfg.env) if cfg.pixels else env
     if task.physics is None:
         raise ConfigError(f"'{cfg.env}' has no MJX physics to render (a Brax task): no video")
-    policy = load_policy(run_dir, env.spec)
-    reset, step = envs.batched(env)
-    length = episode_length(cfg, env)
-
-    def run(agent_state, key):
-        def one(states, _):
-            action = policy.agent.policy(agent_state, states.obs)
-            return step(states, action), states.physics  # the state acted on: [N, n·F?]
-
-        _, xs = jax.lax.scan(one, reset(jax.random.split(key, episodes)), None, length=length)
-        return jnp.swapaxes(xs, 0, 1)  # [N, T, ...]
-
-    xs = np.asarray(jax.jit(run)(policy.state, jax.random.key(seed)))
-    if cfg.pixels:
-        xs = xs.reshape(episodes, length * cfg.frames, -1)  # each step's F task states, in order
-    dt = env.spec.dt / (cfg.frames if cfg.pixels else 1)
-    return xs, task, dt
+    frames = cfg.frames if cfg.pixels else 1
+    return task, frames, env.spec.dt / frames
 
 
 def draw(task, xs: np.ndarray, size: int, camera: int | str = 0) -> np.ndarray:
@@ -109,23 +93,36 @@ def write(frames: np.ndarray, out: str | Path, dt: float) -> tuple[int, float]:
 
 
 def make_video(
-    run_dir: str | Path, out: str | Path, *, episodes: int = 1, size: int = 256, seed: int = 0
+    run_dir: str | Path,
+    out: str | Path,
+    *,
+    episodes: int = 1,
+    size: int = 256,
+    seed: int = 0,
+    evaluation: dict | None = None,
 ) -> dict:
     """Render `episodes` greedy episodes of the run's last checkpoint into `out` (.mp4 or .gif).
 
-    Bad arguments raise `ConfigError` before anything compiles."""
+    The episodes are those of `evaluate_run(run_dir, episodes, seed, record=True)`, or the first
+    `episodes` of an `evaluation` already run with `record=True` (then nothing more runs). Bad
+    arguments raise `ConfigError` before anything compiles."""
     check_out(out)
     if size < 16:
         raise ConfigError(f"--size={size}; must be >= 16")
-    xs, task, dt = rollout_states(run_dir, episodes, seed)
-    frames = draw(task, xs.reshape(-1, xs.shape[-1]), size)
+    task, per_step, dt = renderable(run_dir)
+    if evaluation is None:
+        evaluation = evaluate.evaluate_run(run_dir, episodes, seed, record=True)
+    xs = evaluation["physics"][:episodes]  # [N, T, F·n]: a pixel step's F task states in order
+    frames = draw(task, xs.reshape(len(xs) * xs.shape[1] * per_step, -1), size)
     count, fps = write(frames, out, dt)
-    return {"path": str(out), "frames": count, "fps": fps, "episodes": episodes, "size": size}
+    info = {"path": str(out), "frames": count, "fps": fps, "episodes": len(xs), "size": size}
+    return {**info, "returns": evaluation["returns"][:episodes]}
 
 
 def describe(info: dict) -> str:
     """One line on what `make_video` wrote."""
+    returns = ", ".join(f"{r:.1f}" for r in info["returns"])
     return (
-        f"wrote {info['path']}: {info['episodes']} episode(s), {info['frames']} frames of "
+        f"wrote {info['path']}: {info['episodes']} episode(s) (return {returns}), {info['frames']} frames of "
         f"{info['size']}×{info['size']} at {info['fps']:.0f} fps"
     )
