@@ -10,9 +10,9 @@ or not, and the task states it visits are drawn with the renderer the pixel obse
 The episodes are an evaluation's (`evaluate.evaluate_run(..., record=True)`: `ddpg-jax eval`'s
 rollout, recording the physics states), so `eval --video` draws the first episode it scored, from
 its own compiled program, and `video --episodes N --seed S` the episodes of `eval --episodes N
---seed S`. Frames are drawn in compiled batches. The frame rate is the task's
-control rate, with frames dropped evenly where that exceeds `MAX_FPS` (viewers slow down faster
-GIFs). MP4 goes through the ffmpeg that `imageio-ffmpeg` ships; GIF through Pillow.
+--seed S`. Frames are drawn in compiled batches. The frame rate is the task's control rate, with
+frames dropped evenly where that exceeds `MAX_FPS` (viewers slow down faster GIFs). MP4 goes
+through the ffmpeg that `imageio-ffmpeg` ships; GIF through Pillow.
 """
 
 from __future__ import annotations
