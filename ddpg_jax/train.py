@@ -373,15 +373,9 @@ def all_finite(tree: Any) -> jax.Array:
 
 
 def evaluate_policy(
-    env: Any,
-    agent: Agent,
-    agent_state: Any,
-    key: jax.Array,
-    episodes: int,
-    hp: HParams,
-    episode_length: int,
+    env: Any, agent: Agent, agent_state: Any, key: jax.Array, episodes: int, hp: HParams, episode_length: int,
     record: bool = False,
-) -> Metrics:
+) -> Metrics:  # fmt: skip
     """Run `episodes` episodes of the deterministic policy on fresh eval envs, all in parallel.
 
     Returns:
