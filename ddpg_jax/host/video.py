@@ -9,10 +9,11 @@ or not, and the task states it visits are drawn with the renderer the pixel obse
 
 The episodes are an evaluation's (`evaluate.evaluate_run(..., record=True)`: `ddpg-jax eval`'s
 rollout, recording the physics states), so `eval --video` draws the first episode it scored, from
-its own compiled program, and `video --episodes N --seed S` the episodes of `eval --episodes N
---seed S`. Frames are drawn in compiled batches. The frame rate is the task's control rate, with
-frames dropped evenly where that exceeds `MAX_FPS` (viewers slow down faster GIFs). MP4 goes
-through the ffmpeg that `imageio-ffmpeg` ships; GIF through Pillow.
+its own compiled program (its T steps: for a task that terminates, what follows the end is the
+next episode, which the return does not count), and `video --episodes N --seed S` the episodes of
+`eval --episodes N --seed S`. Frames are drawn in compiled batches. The frame rate is the task's
+control rate, with frames dropped evenly where that exceeds `MAX_FPS` (viewers slow down faster
+GIFs). MP4 goes through the ffmpeg that `imageio-ffmpeg` ships; GIF through Pillow.
 """
 
 from __future__ import annotations
@@ -105,10 +106,14 @@ def make_video(
 
     The episodes are those of `evaluate_run(run_dir, episodes, seed, record=True)`, or the first
     `episodes` of an `evaluation` already run with `record=True` (then nothing more runs). Bad
-    arguments raise `ConfigError` before anything compiles."""
+    arguments raise `ConfigError` before anything (more) compiles."""
     check_out(out)
     if size < 16:
         raise ConfigError(f"--size={size}; must be >= 16")
+    if episodes < 1:
+        raise ConfigError(f"--episodes={episodes}; must be >= 1")
+    if evaluation is not None and "physics" not in evaluation:
+        raise ConfigError("the evaluation recorded no physics states: run it with record=True")
     task, per_step, dt = renderable(run_dir)
     if evaluation is None:
         evaluation = evaluate.evaluate_run(run_dir, episodes, seed, record=True)

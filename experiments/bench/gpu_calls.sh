@@ -40,7 +40,7 @@
 #   OURS_SET=eval_inline=off SEEDS=2 bash experiments/bench/gpu_calls.sh peers_iso  # #20: cartpole's third seed per process, as seeds 0-1 ran, ~250 s
 #   bash experiments/bench/gpu_calls.sh first_run6 conv_seeds                 # #19: orbax imported in a thread vs up front, both tasks; #22: the encoder vmapped, ~400 s
 #   bash experiments/bench/gpu_calls.sh first_run_spans                        # #19 (ran, session 26, H200): JAX's spans of the warm start's loading, both tasks, ~200 s
-#   bash experiments/bench/gpu_calls.sh first_run_serial                       # #19: the programs loaded in turn vs side by side (does the runtime serialise the loads?), both tasks, then the XLA entries' sizes and decompression (carry .whl-zstd too), ~300 s on a slow host
+#   FR_MODES=spans,serial bash experiments/bench/gpu_calls.sh first_run_serial  # #19: the programs loaded in turn vs side by side (does the runtime serialise the loads?), both tasks, then the XLA entries' sizes and decompression (carry .whl-zstd too); ~260 s with these modes, ~450 s with the default spans,serial,spans,serial
 #   bash experiments/bench/gpu_calls.sh profile_ch profile_cp                  # #20: where the chunk's device time goes (busy fraction, kernels by kind), ~500 s on a slow host (session 26: profile_ch ran out of its 150 s on one); profile_px alone
 #   bash experiments/bench/gpu_calls.sh recipe_ch3                             # #20 (ran, session 25, before fast took gamma 0.97 on cheetah): gamma 0.97 and 6 updates a step vs fast, 2 seeds, ~450 s
 #   bash experiments/bench/gpu_calls.sh recipe_ch2                             # #20: cheetah, few large updates at 512-1 024 envs, 2 seeds, ~450 s
