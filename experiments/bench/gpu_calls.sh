@@ -219,7 +219,7 @@ PY
           --json $OUT/first_run_spans_$t.json > $OUT/first_run_spans_$t.log 2>&1; tail -c 200 $OUT/first_run_spans_$t.log | tail -1 | cut -c1-200
         python3 -m experiments.bench.first_run --summarise $OUT/first_run_spans_$t.json
       done ;;
-    first_run_serial) for t in cheetah_run cartpole_swingup; do  # #19 session 26: loads side by side (spans) vs in turn (serial)
+    first_run_serial) for t in ${FR_TASKS:-cheetah_run cartpole_swingup}; do  # #19 session 26: loads side by side (spans) vs in turn (serial)
         timeout 230 python3 -m experiments.bench.first_run --env $t --modes ${FR_MODES:-spans,serial,spans,serial} \
           --json $OUT/first_run_serial_$t.json > $OUT/first_run_serial_$t.log 2>&1; tail -c 200 $OUT/first_run_serial_$t.log | tail -1 | cut -c1-200
         python3 -m experiments.bench.first_run --summarise $OUT/first_run_serial_$t.json
