@@ -24,6 +24,11 @@ import time
 import zlib
 from pathlib import Path
 
+try:  # on the device only where `.whl-zstd` is carried (gpu_calls.sh first_run_serial)
+    import zstandard
+except ImportError:
+    zstandard = None
+
 COLUMNS = ("mb", "raw_mb", "read_s", "zlib_s", "zstd_mb", "zstd_s")
 HEADS = ("MB", "raw MB", "read s", "zlib s", "zstd MB", "zstd s")
 
@@ -48,13 +53,9 @@ def entries(cache: Path) -> list[Path]:
 
 
 def probe(path: Path, repeats: int) -> dict:
-    """One entry: sizes in MB and the read and decompression times in seconds."""
+    """One entry: its codec, sizes in MB and the read and decompression times in seconds."""
     data = path.read_bytes()
     row = {"entry": path.name, "mb": len(data) / 1e6, "read_s": _median_seconds(path.read_bytes, repeats)}
-    try:
-        import zstandard
-    except ImportError:
-        zstandard = None
     try:
         raw = zlib.decompress(data)
         row.update(codec="zlib", raw_mb=len(raw) / 1e6)
@@ -62,14 +63,11 @@ def probe(path: Path, repeats: int) -> dict:
         packed = zstandard.ZstdCompressor().compress(raw) if zstandard else None  # as JAX writes it
     except zlib.error:  # JAX wrote it with zstd already
         row["codec"], packed = "zstd", data
+        if zstandard is not None:
+            row["raw_mb"] = len(zstandard.ZstdDecompressor().decompress(data)) / 1e6
     if zstandard is not None:
         row["zstd_mb"] = len(packed) / 1e6
-        row["raw_mb"] = len(zstandard.ZstdDecompressor().decompress(packed)) / 1e6
         row["zstd_s"] = _median_seconds(lambda: zstandard.ZstdDecompressor().decompress(packed), repeats)
-    return row
-    packed = zstandard.ZstdCompressor().compress(raw)  # what JAX writes with zstandard installed
-    row["zstd_mb"] = len(packed) / 1e6
-    row["zstd_s"] = _median_seconds(lambda: zstandard.ZstdDecompressor().decompress(packed), repeats)
     return row
 
 
