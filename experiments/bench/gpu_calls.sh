@@ -41,6 +41,7 @@
 #   bash experiments/bench/gpu_calls.sh first_run6 conv_seeds                 # #19: orbax imported in a thread vs up front, both tasks; #22: the encoder vmapped, ~400 s
 #   bash experiments/bench/gpu_calls.sh first_run_spans                        # #19 (ran, session 26, H200): JAX's spans of the warm start's loading, both tasks, ~200 s
 #   FR_MODES=spans,serial bash experiments/bench/gpu_calls.sh first_run_serial  # #19: the programs loaded in turn vs side by side (does the runtime serialise the loads?), both tasks, then the XLA entries' sizes and decompression (carry .whl-zstd too); ~260 s with these modes, ~450 s with the default spans,serial,spans,serial
+#   bash experiments/bench/gpu_calls.sh cmdbuf_ch                              # #20: cheetah's chunk with while loops in CUDA graphs vs default, ~330 s
 #   bash experiments/bench/gpu_calls.sh profile_ch profile_cp                  # #20: where the chunk's device time goes (busy fraction, kernels by kind), ~500 s on a slow host (session 26: profile_ch ran out of its 150 s on one); profile_px alone
 #   bash experiments/bench/gpu_calls.sh recipe_ch3                             # #20 (ran, session 25, before fast took gamma 0.97 on cheetah): gamma 0.97 and 6 updates a step vs fast, 2 seeds, ~450 s
 #   bash experiments/bench/gpu_calls.sh recipe_ch2                             # #20: cheetah, few large updates at 512-1 024 envs, 2 seeds, ~450 s
@@ -229,8 +230,14 @@ PY
       PYTHONPATH=$PYTHONPATH:/tmp/zstd timeout 60 python3 -m experiments.bench.xla_cache_entries /tmp/ddpg-first-run-*/cache \
         --top 4 --json $OUT/xla_cache_entries.json ;;
     profile_ch) timeout 280 python3 -m experiments.bench.device_profile --env cheetah_run --chunks 3 --json $OUT/profile_cheetah.json 2>&1 | grep -v '^{' | tail -18 ;;
+    cmdbuf_ch) # #20 (session 28's profile: cheetah's device 41 % idle, ~740 4-byte copies a vector step: a while loop's
+      # predicate read back by the host each iteration): the chunk's untraced env steps/s with XLA's while loops and
+      # conditionals recorded into CUDA graphs (conditional nodes) against the default, same call, default first
+      for flags in "" "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"; do echo "XLA_FLAGS+=$flags"
+        XLA_FLAGS="${XLA_FLAGS:-} $flags" timeout 250 python3 -m experiments.bench.device_profile --env cheetah_run --chunks 3 \
+          --json $OUT/cmdbuf_cheetah${flags:+_while}.json 2>&1 | grep -v '^{' | head -3; done ;;
     profile_cp) timeout 200 python3 -m experiments.bench.device_profile --env cartpole_swingup --chunks 3 --json $OUT/profile_cartpole.json 2>&1 | grep -v '^{' | tail -18 ;;
-    profile_px) timeout 200 python3 -m experiments.bench.device_profile --env cartpole_swingup --runs 2 --chunks 2 \
+    profile_px) timeout 300 python3 -m experiments.bench.device_profile --env cartpole_swingup --runs 2 --chunks 2 \
         --set pixels=true,replay_capacity=200000 --json $OUT/profile_pixels.json 2>&1 | grep -v '^{' | tail -18 ;;
     first_run_ch) timeout 240 python3 -m experiments.bench.first_run --env cheetah_run --modes plain,sample --json $OUT/first_run_cheetah.json 2>&1 | cut -c1-3000 | tail -3 ;;
     peers_ch_inline) timeout 330 python3 -m experiments.bench.peers --figures ours_score \
