@@ -500,6 +500,88 @@ def test_settling_reset_runs_in_the_step_and_equals_the_hand_derived_fall():
     assert _equations(env.step, s, u) < 1.5 * _equations(env.model.transition, s.physics, u)
 
 
+def test_the_observing_stages_and_the_rest_of_forward_compose_to_mjx_forward_bitwise():
+    # `Physics._observing` (positions and velocities with their sensors) then `_after_velocity` is
+    # `mjx.forward`, leaf for leaf and bit for bit; and `written_after_velocity` names every leaf the
+    # rest writes (named, not traced, at run time: the trace below is the check).
+    from envs.physics import mjx
+
+    for name in ("pendulum_swingup", "cartpole_swingup", "hopper_stand"):
+        physics = envs.make(name).physics
+        data = physics.data(envs.make(name).model.init(jax.random.key(3)))
+        data = data.replace(qvel=data.qvel + 0.5)
+        if name != "hopper_stand":  # hopper's compile is minutes; its names are checked below
+            full = jax.jit(functools.partial(mjx.forward, physics.mjx_model))(data)
+            composed = jax.jit(lambda d, p=physics: p._after_velocity(p._observing(d)))(data)
+            for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(composed), strict=True):
+                np.testing.assert_array_equal(a, b)
+        shapes = jax.eval_shape(physics._observing, data)
+        leaves, tree = jax.tree.flatten(shapes)
+        rest = lambda *ls, p=physics, t=tree: jax.tree.leaves(p._after_velocity(jax.tree.unflatten(t, ls)))
+        jaxpr = jax.make_jaxpr(rest)(*leaves).jaxpr
+        written = {i for i, (a, b) in enumerate(zip(jaxpr.invars, jaxpr.outvars, strict=True)) if a is not b}
+        assert written <= physics.written_after_velocity and len(written) >= 6, name
+        paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(shapes)[0]]
+        late = {paths[i] for i in physics.written_after_velocity}
+        assert ".qacc" in late and ".qpos" not in late and ".xpos" not in late
+        assert (".sensordata" in late) == (name == "hopper_stand"), name  # hopper's touch sensors
+
+
+def test_a_step_observes_after_its_loop_where_its_readers_allow_and_gives_the_same_bits(monkeypatch):
+    # Tasks whose observation and reward read only positions and velocities, and whose termination
+    # reads x alone, observe x' with `_observing` after the step's loop; a touch sensor (hopper) or a
+    # termination reading `mjx.Data` keeps the full forward inside it. Either way the same bits: the
+    # falling slider (4 settling steps, episodes of 2 control steps) both ways, over resets.
+    from envs import mjcf, physics
+
+    taken = {}
+    advance = physics.Physics.advance
+
+    def recording(self, *args, **kwargs):
+        taken[self.mj_model] = kwargs["observe_after"]
+        return advance(self, *args, **kwargs)
+
+    monkeypatch.setattr(physics.Physics, "advance", recording)
+    for name, expected in [("pendulum_swingup", True), ("hopper_stand", False)]:
+        env = envs.make(name)
+        jax.eval_shape(env.model.transition, jnp.zeros(env.model.state_dim), jnp.zeros(env.spec.act_dim))
+        assert taken[env.physics.mj_model] is expected, name
+    reads_data = mjcf.make_env(
+        "test/slider_terminates",
+        _SLIDER_XML,
+        reward=lambda data, u: data.qpos[0],
+        observe=lambda data: data.qpos,
+        init_qpos=lambda key, m: jnp.zeros(m.nq),
+        ctrl_dt=0.02,
+        terminated=lambda data: data.qpos[0] > 1.0,
+    )
+    jax.eval_shape(reads_data.model.transition, jnp.zeros(2), jnp.zeros(1))
+    assert taken[reads_data.physics.mj_model] is False
+
+    def rollout(env):
+        states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(1), 3))
+        step, out = jax.jit(jax.vmap(env.step)), []
+        for t in range(5):  # resets after steps 2 and 4
+            states = step(states, jnp.full((3, 1), 0.3 * t - 0.5))
+            out.append(
+                jax.tree.map(
+                    lambda v: (
+                        jax.random.key_data(v) if jax.dtypes.issubdtype(v.dtype, jax.dtypes.prng_key) else v
+                    ),
+                    states,
+                )
+            )
+        return env, out
+
+    after_env, after = rollout(_falling_env("test/falling_after"))
+    monkeypatch.setattr(physics, "observed_by_early_stages", lambda *args: False)
+    inside_env, inside = rollout(_falling_env("test/falling_inside"))
+    assert taken[after_env.physics.mj_model] is True and taken[inside_env.physics.mj_model] is False
+    assert bool(jnp.all(after[1].truncated)) and bool(jnp.all(after[3].truncated))
+    for a, b in zip(jax.tree.leaves(after), jax.tree.leaves(inside), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def _falling_env(name: str):
     """A unit mass on a slide under unit acceleration, reset after 4 settling steps (see above)."""
     from envs import mjcf
