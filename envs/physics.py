@@ -228,8 +228,10 @@ class Physics:
     ) -> Advanced:
         """Holds ctrl(u) for `repeats` control steps of `n_substeps` `mjx.step`s each, from x.
 
-        One `while_loop` whose body is `mjx.forward` then (where a step is due) the integrator, so
-        the compiled program holds a single copy of `forward`:
+        One loop whose body is `mjx.forward` then (where a step is due) the integrator, so the
+        compiled program holds a single copy of `forward` (a `while_loop` with `restart`, whose
+        settling iterations run only where an episode ends; without, a `fori_loop` of a known trip
+        count):
 
         - iterations 0 .. total-1 (total = repeats·n_substeps) are `mjx.step`s;
         - iteration total rebuilds the data from x' and forwards it: exactly `forward(x')`, which
@@ -297,15 +299,16 @@ class Physics:
 
         def cond(carry):
             i, _, out = carry
-            if restart is None:
-                return i < first
             return (i < first) | ((i >= first) & (i <= observed) & out.done)
 
         zeros_obs = jnp.zeros(obs_shape.shape, obs_shape.dtype)
         false = jnp.zeros((), bool)
         out = Advanced(x, jnp.zeros((), x.dtype), zeros_obs, false, zeros_obs, false, x0)
         carry = batched_as(x[0], (jnp.zeros((), jnp.int32), self.data(x, ctrl), out))
-        out = jax.lax.while_loop(cond, body, carry)[2]
+        if restart is None:  # a trip count known when compiling: no predicate to read back each iteration
+            out = jax.lax.fori_loop(0, first, lambda _, carry: body(carry), carry)[2]
+        else:
+            out = jax.lax.while_loop(cond, body, carry)[2]
         if not observe_after:
             return out
         data = self._observing(self.data(out.x))  # the readers of x' read these stages alone
