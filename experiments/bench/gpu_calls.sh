@@ -25,7 +25,7 @@
 #   bash experiments/bench/gpu_calls.sh anchors                                # issue #23, ~560 s
 #   bash experiments/bench/gpu_calls.sh table_fast_a                           # issue #23, ~500 s
 #   bash experiments/bench/gpu_calls.sh start_ch                               # #19: cheetah cold + warm start, ~200 s
-#   bash experiments/bench/gpu_calls.sh rollout_ch                             # #19/#20: cheetah's env step alone, 128 and 1 024 envs, ~150 s
+#   bash experiments/bench/gpu_calls.sh rollout_ch                             # #19/#20: cheetah's env step alone (early-stage observation vs full forward), 128 and 1 024 envs, ~300 s
 #   bash experiments/bench/gpu_calls.sh kernel_big                             # issue #20, ~120 s
 #   bash experiments/bench/gpu_calls.sh start_ch0 start_ch0_par                # #19: cheetah cold, XLA's parallel LLVM codegen off and on, ~200 s
 #   bash experiments/bench/gpu_calls.sh envload start_cp2 warm_log start_cp_cmdbuf start_cp_eager  # #19: the task's load profiled; the warm first execution, ~280 s
@@ -142,7 +142,9 @@ for job in "$@"; do
     start_ch0) timeout 150 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 0 --json $OUT/start_cheetah_cold.json 2>&1 | tail -4 ;;
     start_ch0_par) XLA_FLAGS=--xla_gpu_enable_llvm_module_compilation_parallelism=true timeout 150 python3 -m experiments.bench.compile_time \
         --env cheetah_run --warm-runs 0 --json $OUT/start_cheetah_cold_par.json 2>&1 | tail -4 ;;
-    rollout_ch) for n in 128 1024; do timeout 200 python3 -m experiments.bench.rollout --env cheetah_run --envs $n --steps 1100 --ceiling --json $OUT/rollout_cheetah_$n.json 2>&1 | tail -2; done ;;
+    rollout_ch) # session 28: the reached state observed by the early stages alone, against the full forward, same call
+      for n in 128 1024; do for v in ceiling full-forward; do timeout 200 python3 -m experiments.bench.rollout --env cheetah_run --envs $n --steps 1100 \
+        --$v --json $OUT/rollout_cheetah_${n}_$v.json 2>&1 | tail -2; done; done ;;
     start_short) timeout 130 python3 -m experiments.bench.compile_time --env cartpole_swingup --warm-runs 2 --breakdown --json $OUT/start_cartpole.json 2>&1 | tail -12
         timeout 170 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 1 --json $OUT/start_cheetah.json 2>&1 | tail -8 ;;
     autotune) XLA_FLAGS=--xla_gpu_autotune_level=0 timeout 120 python3 -m experiments.bench.compile_time --env cheetah_run --warm-runs 0 --json $OUT/start_cheetah_autotune0.json 2>&1 | tail -6 ;;

@@ -10,6 +10,10 @@ trees can be checked to step the same physics.
 states, with no observation, reward, reset or exact re-forward at the reached state — the physics'
 own rate, the most an env step over it can reach.
 
+`--full-forward` observes the reached state with a full `mjx.forward`, as every task did before
+session 28, instead of the position and velocity stages alone where the task's readers allow
+(`envs.physics.observed_by_early_stages`): the same tree's two env steps side by side.
+
     python -m experiments.bench.rollout --env cheetah_run --envs 32 --steps 1100 --json out.json
 """
 
@@ -31,11 +35,16 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--ceiling", action="store_true", help="also time bare mjx.step (MJX tasks)")
+    p.add_argument("--full-forward", action="store_true", help="observe x' with a full mjx.forward")
     args = p.parse_args(argv)
 
     import jax
 
     import envs
+    import envs.physics
+
+    if args.full_forward:  # read when the step is first traced, below
+        envs.physics.observed_by_early_stages = lambda *_: False
 
     env = envs.make(args.env)
     reset, step = envs.batched(env)
@@ -55,7 +64,13 @@ def main(argv=None) -> int:
     meta = {"device": str(jax.devices()[0].device_kind), "jax": jax.__version__}
     emit = Rows(args.json, meta).emit
     compile_s, runs, (reward, resets) = _timed(rollout, args.repeats)
-    row = {"figure": "rollout", "env": args.env, "envs": n, "steps": args.steps}
+    row = {
+        "figure": "rollout",
+        "env": args.env,
+        "envs": n,
+        "steps": args.steps,
+        "full_forward": args.full_forward,
+    }
     emit(
         {
             **row,
