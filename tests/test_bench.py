@@ -194,7 +194,16 @@ def test_rollout_row_counts_the_episodes_of_the_probe(tmp_path, monkeypatch, cap
     assert "probe: no MJX physics, no ceiling to time" in capsys.readouterr().out
 
 
-def test_rollout_ceiling_times_bare_mjx_steps_beside_the_env(tmp_path):
+def test_rollout_ceiling_times_bare_mjx_steps_beside_the_env(tmp_path, monkeypatch):
+    import envs.physics
+
+    taken, advance = [], envs.physics.Physics.advance
+
+    def recording(self, *args, **kwargs):  # which observation each traced step took
+        taken.append(kwargs["observe_after"])
+        return advance(self, *args, **kwargs)
+
+    monkeypatch.setattr(envs.physics.Physics, "advance", recording)
     out = tmp_path / "rollout.json"
     argv = ["--env", "pendulum_swingup", "--envs", "2", "--steps", "5", "--repeats", "1", "--ceiling"]
     assert rollout.main([*argv, "--json", str(out)]) == 0
@@ -202,6 +211,16 @@ def test_rollout_ceiling_times_bare_mjx_steps_beside_the_env(tmp_path):
     assert (env_row["figure"], bare["figure"]) == ("rollout", "rollout_ceiling")
     assert (bare["envs"], bare["steps"]) == (2, 5) and len(bare["run_s"]) == 1
     positive(bare, "compile_s", "env_steps_per_s")
+    # the old observation (a full forward inside the loop) in the same process: the same rewards
+    checked, early = envs.physics.observed_by_early_stages, set(taken)
+    taken.clear()
+    argv[argv.index("--ceiling")] = "--full-forward"
+    assert rollout.main([*argv, "--json", str(out)]) == 0
+    _, (full,) = rows_of(out)
+    assert (early, set(taken)) == ({True}, {False})  # pendulum's readers allow the early stages
+    assert (full["full_forward"], env_row["full_forward"]) == (True, False)
+    assert full["reward_sum"] == env_row["reward_sum"]
+    assert envs.physics.observed_by_early_stages is checked  # put back
 
 
 def test_envload_profiles_a_tasks_load(capsys):

@@ -23,6 +23,7 @@ import argparse
 import statistics
 import time
 from pathlib import Path
+from unittest import mock
 
 from experiments.bench.common import Rows
 
@@ -38,13 +39,22 @@ def main(argv=None) -> int:
     p.add_argument("--full-forward", action="store_true", help="observe x' with a full mjx.forward")
     args = p.parse_args(argv)
 
+    import envs.physics
+    import envs.registry
+
+    if not args.full_forward:
+        return _rollouts(args)
+    # the task's readers are checked when its step is first traced: a task made afresh, away from
+    # (and not left in) the registry's per-process cache, whose step another caller may have traced
+    no_check = mock.patch.object(envs.physics, "observed_by_early_stages", lambda *_: False)
+    with no_check, mock.patch.dict(envs.registry._cache, clear=True):
+        return _rollouts(args)
+
+
+def _rollouts(args) -> int:
     import jax
 
     import envs
-    import envs.physics
-
-    if args.full_forward:  # read when the step is first traced, below
-        envs.physics.observed_by_early_stages = lambda *_: False
 
     env = envs.make(args.env)
     reset, step = envs.batched(env)
