@@ -23,10 +23,10 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from jax.extend.core import Literal
 
 from envs.core import Model, Stepped, make_model
 from envs.mjx_import import mjx
+from envs.readers import observed_by_early_stages
 from envs.traced import traced_once
 
 
@@ -235,21 +235,24 @@ class Physics:
 
         - iterations 0 .. total-1 (total = repeats·n_substeps) are `mjx.step`s;
         - iteration total rebuilds the data from x' and forwards it: exactly `forward(x')`, which
-          the reward, observation and termination read;
+          the reward, observation and termination read (not with `observe_after`, below);
         - with `restart=(x0, truncating)`, the iterations after it run only when the step ends the
           episode (truncating or terminated(x')): `settle` zero-control `mjx.step`s from x0 (total+1
           .. total+settle; `Physics.settle`, which puts the result `at_rest`), then one that
           forwards the restart state to observe it. Under `vmap` the loop runs them only while some
-          batch element resets.
+          batch element resets. (With `observe_after` each of these is one iteration earlier.)
 
         `reward(data)` is summed over the forwards that end each control step; `observe(data)` and
         `terminated(x, data)` are read at x'.
 
         With `observe_after` (for readers that read nothing past the velocity stage, and a
-        `terminated` that reads x alone: `model_over` checks), iteration total is the first settling
-        step, and x' is observed after the loop by `_observing` — the position and velocity stages
-        alone, not a second full forward with its constraint solver. Same values: the stages the
-        readers read are the same operations on the same data.
+        `terminated` that reads x alone: `model_over` checks), iteration total starts from x0 (the
+        first settling step, or where `settle` is 0 the restart state's forward), and x' is observed
+        after the loop by `_observing` — the position and velocity stages alone, not one more loop
+        iteration of the full forward with its constraint solver; the program then holds a second
+        copy of those stages (compiling ~25 % longer on cheetah_run, CPU). Same values: the stages
+        the readers read are the same operations on the same data (bitwise on the CPU, tested; on
+        the GPU a separate computation may fuse differently in the last bits).
         """
         ctrl = self.ctrl(u).astype(x.dtype)
         total = repeats * self.n_substeps
@@ -359,7 +362,8 @@ def model_over(
         settle: zero-control physics steps a reset runs from init's state (Playground's cheetah
             drops its body onto the floor for 200): `Model.init` is `Physics.settle(init(key))`,
             and `autoreset` runs them inside the step's own loop, where an episode ends — so the
-            step's program holds one copy of the physics, not a second for the reset.
+            step's program holds one copy of the physics, not a second for the reset (beside it,
+            where the readers allow `observe_after`, only the position and velocity stages).
     """
 
     sample = traced_once(init)  # Playground's reset builds and forwards a whole `mjx.Data`: dead here
@@ -399,36 +403,3 @@ def model_over(
     return make_model(
         physics.layout.size, physics.layout.nu, model_init, transition, observe_x, terminated_x, autoreset
     )
-
-
-def observed_by_early_stages(
-    physics: Physics, observe: Callable, reward: Callable, terminated: Callable
-) -> bool:
-    """Whether `observe(data)` and `reward(data, u)` read no leaf of `mjx.Data` that `mjx.forward`
-    writes after its velocity stage, and `terminated(x, data)` reads no leaf at all: then
-    `Physics.advance` may observe x' with the position and velocity stages alone
-    (`observe_after`). Decided from the functions' jaxprs (which inputs their outputs depend on),
-    so a task that reads a touch sensor, a force or an acceleration keeps the full forward."""
-    data = jax.eval_shape(lambda: physics._observing(physics.make_data()))
-    dtype = data.qpos.dtype
-    u = jax.ShapeDtypeStruct((physics.layout.nu,), dtype)
-    x = jax.ShapeDtypeStruct((physics.layout.size,), dtype)
-    late = physics.written_after_velocity
-    return not (
-        _reads(observe, data) & late
-        or _reads(reward, data, u) & late
-        or _reads(lambda d, x: terminated(x, d), data, x)
-    )
-
-
-def _reads(fn: Callable, data: Any, *args: Any) -> set[int]:
-    """The leaves of `data` (in `jax.tree.flatten`'s order) that `fn(data, *args)`'s outputs depend
-    on: a backward liveness pass over its jaxpr, where an equation with a nested jaxpr (a loop, a
-    `jit`) counts as reading all its inputs."""
-    leaves, tree = jax.tree.flatten(data)
-    jaxpr = jax.make_jaxpr(lambda ls, *a: fn(jax.tree.unflatten(tree, ls), *a))(leaves, *args).jaxpr
-    live = {v for v in jaxpr.outvars if not isinstance(v, Literal)}
-    for eqn in reversed(jaxpr.eqns):
-        if any(v in live for v in eqn.outvars):
-            live.update(v for v in eqn.invars if not isinstance(v, Literal))
-    return {i for i, v in enumerate(jaxpr.invars[: len(leaves)]) if v in live}

@@ -219,7 +219,8 @@ def test_rollout_ceiling_times_bare_mjx_steps_beside_the_env(tmp_path, monkeypat
     _, (full,) = rows_of(out)
     assert (early, set(taken)) == ({True}, {False})  # pendulum's readers allow the early stages
     assert (full["full_forward"], env_row["full_forward"]) == (True, False)
-    assert full["reward_sum"] == env_row["reward_sum"]
+    assert (full["reward_sum"], full["final_obs_sum"]) == (env_row["reward_sum"], env_row["final_obs_sum"])
+    assert env_row["final_obs_sum"] != 0.0  # pendulum's rewards near the bottom are 0: the observations tell
     assert envs.physics.observed_by_early_stages is checked  # put back
 
 

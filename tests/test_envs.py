@@ -531,7 +531,9 @@ def test_a_step_observes_after_its_loop_where_its_readers_allow_and_gives_the_sa
     # Tasks whose observation and reward read only positions and velocities, and whose termination
     # reads x alone, observe x' with `_observing` after the step's loop; a touch sensor (hopper) or a
     # termination reading `mjx.Data` keeps the full forward inside it. Either way the same bits: the
-    # falling slider (4 settling steps, episodes of 2 control steps) both ways, over resets.
+    # falling slider (4 settling steps, episodes of 2 steps) both ways, over resets, with 2 substeps
+    # a control step and with 3 control steps of 1 substep each (action repeat), its reward and
+    # observation reading the body's position (the kinematics' `xpos`), never 0.
     from envs import mjcf, physics
 
     taken = {}
@@ -573,13 +575,41 @@ def test_a_step_observes_after_its_loop_where_its_readers_allow_and_gives_the_sa
             )
         return env, out
 
-    after_env, after = rollout(_falling_env("test/falling_after"))
+    cases = [(1, 0.02), (3, 0.01)]  # (control steps a step, seconds a control step): 2 substeps, then 1
+    after = [rollout(_sliding_env(f"test/sliding_after_{r}", r, dt)) for r, dt in cases]
     monkeypatch.setattr(physics, "observed_by_early_stages", lambda *args: False)
-    inside_env, inside = rollout(_falling_env("test/falling_inside"))
-    assert taken[after_env.physics.mj_model] is True and taken[inside_env.physics.mj_model] is False
-    assert bool(jnp.all(after[1].truncated)) and bool(jnp.all(after[3].truncated))
-    for a, b in zip(jax.tree.leaves(after), jax.tree.leaves(inside), strict=True):
-        np.testing.assert_array_equal(a, b)
+    inside = [rollout(_sliding_env(f"test/sliding_inside_{r}", r, dt)) for r, dt in cases]
+    for (repeats, _), (after_env, a), (inside_env, b) in zip(cases, after, inside, strict=True):
+        assert taken[after_env.physics.mj_model] is True and taken[inside_env.physics.mj_model] is False
+        assert bool(jnp.all(a[1].truncated)) and bool(jnp.all(a[3].truncated))
+        assert float(jnp.min(a[0].reward)) > repeats * 1.2  # each control step's xpos ≥ 0.25, + 1 − 0.05
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+            np.testing.assert_array_equal(x, y)
+
+
+def _sliding_env(name: str, repeats: int, ctrl_dt: float):
+    """The falling slider from x = 0.25, reset after 4 settling steps, `repeats` control steps a
+    step: its reward (xpos + 1 + u/10 a control step) and observation read the body's position."""
+    from envs import mjcf, physics
+
+    reward = lambda data, u: data.xpos[1, 0] + 1.0 + 0.1 * u[0]
+    observe = lambda data: jnp.concatenate([data.xpos[1], data.qvel])
+    xml = _SLIDER_XML.replace('gravity="0 0 0"', 'gravity="1 0 0"')
+    start = lambda key, m: jnp.full(m.nq, 0.25)
+    env = mjcf.make_env(
+        name, xml, reward=reward, observe=observe, init_qpos=start, ctrl_dt=ctrl_dt, episode_length=2
+    )
+    p = env.physics
+
+    def init(key):
+        data = p.make_data()
+        return p.layout.flatten(data.replace(qpos=start(key, p.mj_model).astype(data.qpos.dtype)))
+
+    finite = lambda x, data: ~p.is_finite(x)
+    model = physics.model_over(
+        p, init=init, reward=reward, observe=observe, terminated=finite, repeats=repeats, settle=4
+    )
+    return dataclasses.replace(env, model=model)
 
 
 def _falling_env(name: str):

@@ -2,8 +2,8 @@
 
 One program: `reset` of `--envs` envs, then `--steps` `env.step`s in a `lax.scan` (auto-resets
 included: DM Control episodes end together, every 1 000 steps). Compile time apart; the median of
-`--repeats` timed calls after a warm one, each from a new key. The reward sum is printed so that two
-trees can be checked to step the same physics.
+`--repeats` timed calls after a warm one, each from a new key. The sums of the rewards and of the last
+observations are printed so that two trees can be checked to step the same physics.
 
 `--ceiling` (MJX tasks) times a second program beside it: the same number of control steps of bare
 `mjx.step` (`n_substeps` each, the action rescaled onto the actuators' range) from the same initial
@@ -53,6 +53,7 @@ def main(argv=None) -> int:
 
 def _rollouts(args) -> int:
     import jax
+    import jax.numpy as jnp
 
     import envs
 
@@ -69,11 +70,11 @@ def _rollouts(args) -> int:
         state, (reward, done) = jax.lax.scan(
             one, reset(jax.random.split(key, n)), jax.random.split(key, args.steps)
         )
-        return reward.sum(), done.sum()
+        return reward.sum(), done.sum(), state.obs.astype(jnp.float32).sum()
 
     meta = {"device": str(jax.devices()[0].device_kind), "jax": jax.__version__}
     emit = Rows(args.json, meta).emit
-    compile_s, runs, (reward, resets) = _timed(rollout, args.repeats)
+    compile_s, runs, (reward, resets, obs) = _timed(rollout, args.repeats)
     row = {
         "figure": "rollout",
         "env": args.env,
@@ -89,6 +90,7 @@ def _rollouts(args) -> int:
             "env_steps_per_s": n * args.steps / statistics.median(runs),
             "resets": int(resets),
             "reward_sum": float(reward),
+            "final_obs_sum": float(obs),
         }
     )
     if args.ceiling:
