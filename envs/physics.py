@@ -367,7 +367,15 @@ def model_over(
     """
 
     sample = traced_once(init)  # Playground's reset builds and forwards a whole `mjx.Data`: dead here
-    observe_after = functools.cache(lambda: observed_by_early_stages(physics, observe, reward, terminated))
+
+    @functools.cache  # decided at the first trace of a step
+    def observe_after():
+        data = jax.eval_shape(lambda: physics._observing(physics.make_data()))
+        x, u = (jax.ShapeDtypeStruct((n,), data.qpos.dtype) for n in (physics.layout.size, physics.layout.nu))
+        return observed_by_early_stages(
+            data, physics.written_after_velocity, x, u, observe, reward, terminated
+        )
+
     model_init = traced_once(lambda key: physics.settle(sample(key), settle)) if settle else sample
 
     def advance(x, u, restart=None):

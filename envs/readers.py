@@ -9,28 +9,21 @@ touch sensor, a force or an acceleration keeps the full forward.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import jax
 from jax.extend.core import Literal
 
-if TYPE_CHECKING:
-    from envs.physics import Physics
-
 
 def observed_by_early_stages(
-    physics: Physics, observe: Callable, reward: Callable, terminated: Callable
+    data: Any, late: frozenset[int], x: Any, u: Any, observe: Callable, reward: Callable, terminated: Callable
 ) -> bool:
-    """Whether `observe(data)` and `reward(data, u)` read no leaf of `mjx.Data` that `mjx.forward`
-    writes after its velocity stage, and `terminated(x, data)` reads no leaf at all: then
-    `Physics.advance` may observe x' with the position and velocity stages alone
-    (`observe_after`). Decided from the functions' jaxprs (which inputs their outputs depend on),
-    so a task that reads a touch sensor, a force or an acceleration keeps the full forward."""
-    data = jax.eval_shape(lambda: physics._observing(physics.make_data()))
-    dtype = data.qpos.dtype
-    u = jax.ShapeDtypeStruct((physics.layout.nu,), dtype)
-    x = jax.ShapeDtypeStruct((physics.layout.size,), dtype)
-    late = physics.written_after_velocity
+    """Whether `observe(data)` and `reward(data, u)` read none of the `late` leaves of `mjx.Data`
+    (those `mjx.forward` writes after its velocity stage; indices in `jax.tree.flatten`'s order), and
+    `terminated(x, data)` reads no leaf at all: then `Physics.advance` may observe x' with the
+    position and velocity stages alone (`observe_after`). Decided from the functions' jaxprs (which
+    inputs their outputs depend on), so a task that reads a touch sensor, a force or an acceleration
+    keeps the full forward. `data`, `x` [n] and `u` [nu] are abstract (`jax.ShapeDtypeStruct`s)."""
     return not (
         _reads(observe, data) & late
         or _reads(reward, data, u) & late

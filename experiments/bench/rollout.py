@@ -12,7 +12,8 @@ own rate, the most an env step over it can reach.
 
 `--full-forward` observes the reached state with a full `mjx.forward`, as every task did before
 session 28, instead of the position and velocity stages alone where the task's readers allow
-(`envs.physics.observed_by_early_stages`): the same tree's two env steps side by side.
+(`envs.readers.observed_by_early_stages`, patched where `envs.physics` calls it): the same tree's
+two env steps side by side.
 
     python -m experiments.bench.rollout --env cheetah_run --envs 32 --steps 1100 --json out.json
 """
