@@ -128,6 +128,9 @@ class Config:
     """Pixels: height and width of each rendered frame."""
     frames: int = 3
     """Pixels: the action repeat and the frames stacked per observation (the paper's 3)."""
+    pixel_shift: int = 0
+    """Pixels: p > 0 shifts each sampled image by up to ±p pixels at update time (DrQ's random shift,
+    `ddpg_jax.augment`); 0: off, as in the DDPG paper."""
     conv: str = "patches"
     """Pixels: the encoder's convolutions as one matrix product over the image's patches
     ("patches", im2col: fast in XLA's CPU loops) or as XLA's convolution ("xla"; `networks.Conv`)."""
@@ -377,6 +380,8 @@ def validate(cfg: Config, hp: HParams) -> None:
         raise ConfigError(f"pixel_size={cfg.pixel_size}; must be in [16, 512]")
     if cfg.pixels and cfg.frames < 1:
         raise ConfigError(f"frames={cfg.frames}; must be >= 1")
+    if cfg.pixel_shift and not (cfg.pixels and 0 < cfg.pixel_shift < cfg.pixel_size // 2):
+        raise ConfigError(f"pixel_shift={cfg.pixel_shift}; must be in [0, pixel_size/2) with pixels=true")
     if cfg.conv != "patches" and not cfg.pixels:
         raise ConfigError(f"conv={cfg.conv} applies to the pixel encoder: set pixels=true")
     values = {k: np.asarray(v) for k, v in hp._asdict().items()}

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 
 import envs
-from ddpg_jax import agents, inline_eval
+from ddpg_jax import agents, augment, inline_eval
 from ddpg_jax.config import Config, HParams, inline_groups
 from ddpg_jax.noise import NoiseParams, make_noise
 from ddpg_jax.replay import StepBatch, make_replay
@@ -243,10 +243,13 @@ def make_train(
             after, more = extend(state, action, after, ext_key, hp, learning=True)
             ext_stats = {**ext_stats, **more}
         if updates:
+            sample = lambda k: replay.sample(after.replay, k, hp.gamma)  # noqa: E731
+            if cfg.pixel_shift:  # DrQ's random shift of the minibatch's images
+                sample = augment.shifted(sample, cfg.image_shape, cfg.pixel_shift)
             agent_state, metrics = run_updates(
                 agent,
                 after.agent,
-                lambda k: replay.sample(after.replay, k, hp.gamma),
+                sample,
                 learn_key,
                 cfg.updates_per_step,
                 hp,

@@ -16,11 +16,12 @@ import numpy as np
 import pytest
 
 import envs
-from ddpg_jax import cli, networks
+from ddpg_jax import augment, cli, networks
 from ddpg_jax.config import Config, ConfigError, HParams, validate
 from ddpg_jax.host import driver, memory
 from ddpg_jax.host.policy import load_policy
 from ddpg_jax.replay import bytes_per_transition, make_replay
+from ddpg_jax.types import Transition
 from envs import pixels, render
 
 SIZE, FRAMES = 16, 3
@@ -114,7 +115,7 @@ SMALL = [
     *("--set", "pixels=true"), *("--set", f"pixel_size={SIZE}"), *("--set", "episode_length=20"),
     *("--set", "batch_size=16"), *("--set", "warmup_steps=32"), *("--set", "replay_capacity=512"),
     *("--set", "actor_hidden=16,16"), *("--set", "critic_hidden=16,16"), *("--set", "eval_every=32"),
-    *("--set", "eval_episodes=2"), *("--set", "checkpoint_every=1"),
+    *("--set", "eval_episodes=2"), *("--set", "checkpoint_every=1"), *("--set", "pixel_shift=2"),
 ]  # fmt: skip
 
 
@@ -123,9 +124,61 @@ def metrics(run):
     return [{k: v for k, v in x.items() if k not in ("charts/SPS", "charts/wall_seconds")} for x in lines]
 
 
-def test_a_pixel_run_resumes_bitwise_evaluates_and_makes_videos(tmp_path, capsys):
+def test_a_shift_moves_each_image_by_its_offset_repeating_the_border():
+    # by hand: a 3×3 one-channel image padded by 1 and cropped at (0, 0) moves down and right by one
+    image = np.arange(9, dtype=np.uint8).reshape(1, 3, 3, 1)
+    out = augment.shift_images(jnp.asarray(image), jnp.array([[0, 0]]), 1)
+    np.testing.assert_array_equal(out[0, ..., 0], [[0, 0, 1], [0, 0, 1], [3, 3, 4]])
+    # against numpy's edge padding and a crop, every offset; (p, p) is the identity
+    pad = 2
+    images = np.asarray(jax.random.randint(jax.random.key(0), (3, 6, 5, 2), 0, 256), np.uint8)
+    offsets = np.array([[2, 2], [0, 4], [4, 1]])
+    out = np.asarray(augment.shift_images(jnp.asarray(images), jnp.asarray(offsets), pad))
+    padded = np.pad(images, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+    for b, (dy, dx) in enumerate(offsets):
+        np.testing.assert_array_equal(out[b], padded[b, dy : dy + 6, dx : dx + 5])
+    assert out.dtype == np.uint8 and np.array_equal(out[0], images[0])
+
+
+def test_a_minibatch_is_shifted_per_image_with_obs_and_next_obs_apart():
+    shape, pad, batch = (8, 8, 6), 2, 64
+    obs = jax.random.randint(jax.random.key(1), (batch, math.prod(shape)), 0, 256).astype(jnp.uint8)
+    keys = []
+
+    def sample(key):
+        keys.append(key)
+        reward = jnp.arange(batch, dtype=jnp.float32)
+        return Transition(obs, jnp.zeros((batch, 1)), reward, jnp.ones(batch), obs)
+
+    out = augment.shifted(sample, shape, pad)(jax.random.key(2))
+    assert out.obs.shape == obs.shape and out.obs.dtype == jnp.uint8
+    np.testing.assert_array_equal(out.reward, np.arange(batch))
+    assert not np.array_equal(keys[0], jax.random.key(2))  # the sample draws from a key of its own
+    images = np.asarray(obs).reshape(batch, *shape)
+    padded = np.pad(images, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+
+    def offset(shifted, b):  # the one offset in {0, …, 2p}² that gives this image
+        found = [
+            (dy, dx)
+            for dy in range(2 * pad + 1)
+            for dx in range(2 * pad + 1)
+            if np.array_equal(shifted[b], padded[b, dy : dy + 8, dx : dx + 8])
+        ]
+        assert len(found) == 1
+        return found[0]
+
+    first = [offset(np.asarray(out.obs).reshape(batch, *shape), b) for b in range(batch)]
+    second = [offset(np.asarray(out.next_obs).reshape(batch, *shape), b) for b in range(batch)]
+    assert len(set(first)) > 12 and sum(a != b for a, b in zip(first, second, strict=True)) > batch * 3 // 4
+
+
+def test_a_pixel_run_resumes_bitwise_evaluates_and_makes_videos(tmp_path, capsys, monkeypatch):
     full, part = tmp_path / "full", tmp_path / "part"
+    wrapped = []  # the loop's minibatches go through DrQ's shift (pixel_shift=2), traced once
+    shifted = augment.shifted
+    monkeypatch.setattr(augment, "shifted", lambda *a: wrapped.append(a[1:]) or shifted(*a))
     assert cli.main(["train", *SMALL, "--total-steps", "128", "--out", str(full)]) == 0
+    assert wrapped == [((SIZE, SIZE, 9), 2)]
     assert cli.main(["train", *SMALL, "--total-steps", "64", "--out", str(part)]) == 0
     assert cli.main(["resume", str(part), "--total-steps", "128", "--no-progress"]) == 0
     history = metrics(full)
@@ -178,9 +231,13 @@ def test_bad_pixel_settings_are_one_line_errors(tmp_path, capsys):
         (dict(pixel_size=8), "pixel_size=8"),
         (dict(frames=0), "frames=0"),
         (dict(conv="cudnn"), "conv='cudnn'; choose one of patches, xla"),
+        (dict(pixel_size=16, pixel_shift=8), "pixel_shift=8; must be in \\[0, pixel_size/2\\)"),
+        (dict(pixel_shift=-1), "pixel_shift=-1"),
     ]:
         with pytest.raises(ConfigError, match=match):
             validate(Config(pixels=True, **bad), hp)
+    with pytest.raises(ConfigError, match="pixel_shift=4; must be in .* with pixels=true"):
+        validate(Config(pixel_shift=4), hp)
     with pytest.raises(ConfigError, match="conv=xla applies to the pixel encoder"):
         validate(Config(conv="xla"), hp)  # a state run has no convolution (nor a key split by it)
     with pytest.raises(ConfigError, match="no MJX physics"):
