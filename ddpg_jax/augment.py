@@ -20,6 +20,8 @@ import jax.numpy as jnp
 
 from ddpg_jax.types import Transition
 
+SHIFT_STREAM = 0x5348  # fold_in constant naming the shifts' key stream ("SH")
+
 
 def shift_images(images: jax.Array, offsets: jax.Array, pad: int) -> jax.Array:
     """images [B, H, W, C] padded by `pad` (border pixels repeated), cropped back to H×W at
@@ -42,12 +44,13 @@ def random_shift(obs: jax.Array, key: jax.Array, image_shape: tuple[int, int, in
 def shifted(
     sample: Callable[[jax.Array], Transition], image_shape: tuple[int, int, int], pad: int
 ) -> Callable[[jax.Array], Transition]:
-    """`sample(key) -> Transition [B]` wrapped so that its obs and next_obs come shifted (DrQ): the
-    key splits into the sample's, obs's and next_obs's."""
+    """`sample(key) -> Transition [B]` wrapped so that its obs and next_obs come shifted (DrQ). The
+    sample keeps its key, so a run draws the same minibatches with and without the shift; the
+    offsets come from a stream of their own (`SHIFT_STREAM`), split for obs and next_obs."""
 
     def sample_shifted(key: jax.Array) -> Transition:
-        sample_key, obs_key, next_key = jax.random.split(key, 3)
-        batch = sample(sample_key)
+        obs_key, next_key = jax.random.split(jax.random.fold_in(key, SHIFT_STREAM))
+        batch = sample(key)
         return batch._replace(
             obs=random_shift(batch.obs, obs_key, image_shape, pad),
             next_obs=random_shift(batch.next_obs, next_key, image_shape, pad),

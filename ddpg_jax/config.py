@@ -380,8 +380,11 @@ def validate(cfg: Config, hp: HParams) -> None:
         raise ConfigError(f"pixel_size={cfg.pixel_size}; must be in [16, 512]")
     if cfg.pixels and cfg.frames < 1:
         raise ConfigError(f"frames={cfg.frames}; must be >= 1")
-    if cfg.pixel_shift and not (cfg.pixels and 0 < cfg.pixel_shift < cfg.pixel_size // 2):
-        raise ConfigError(f"pixel_shift={cfg.pixel_shift}; must be in [0, pixel_size/2) with pixels=true")
+    if cfg.pixel_shift and not cfg.pixels:
+        raise ConfigError(f"pixel_shift={cfg.pixel_shift} applies to pixel observations: set pixels=true")
+    if cfg.pixels and not (0 <= cfg.pixel_shift and 2 * cfg.pixel_shift < cfg.pixel_size):
+        limit, size = (cfg.pixel_size + 1) // 2, cfg.pixel_size
+        raise ConfigError(f"pixel_shift={cfg.pixel_shift}; must be in [0, {limit}) for pixel_size={size}")
     if cfg.conv != "patches" and not cfg.pixels:
         raise ConfigError(f"conv={cfg.conv} applies to the pixel encoder: set pixels=true")
     values = {k: np.asarray(v) for k, v in hp._asdict().items()}

@@ -141,35 +141,42 @@ def test_a_shift_moves_each_image_by_its_offset_repeating_the_border():
 
 
 def test_a_minibatch_is_shifted_per_image_with_obs_and_next_obs_apart():
-    shape, pad, batch = (8, 8, 6), 2, 64
-    obs = jax.random.randint(jax.random.key(1), (batch, math.prod(shape)), 0, 256).astype(jnp.uint8)
+    shape, pad, batch = (8, 8, 6), 2, 256
+    draw = lambda seed: jax.random.randint(jax.random.key(seed), (batch, math.prod(shape)), 0, 256)  # noqa: E731
+    obs, next_obs = draw(1).astype(jnp.uint8), draw(3).astype(jnp.uint8)
     keys = []
 
     def sample(key):
         keys.append(key)
         reward = jnp.arange(batch, dtype=jnp.float32)
-        return Transition(obs, jnp.zeros((batch, 1)), reward, jnp.ones(batch), obs)
+        return Transition(obs, jnp.zeros((batch, 1)), reward, jnp.ones(batch), next_obs)
 
     out = augment.shifted(sample, shape, pad)(jax.random.key(2))
-    assert out.obs.shape == obs.shape and out.obs.dtype == jnp.uint8
+    assert out.obs.shape == obs.shape and out.obs.dtype == out.next_obs.dtype == jnp.uint8
     np.testing.assert_array_equal(out.reward, np.arange(batch))
-    assert not np.array_equal(keys[0], jax.random.key(2))  # the sample draws from a key of its own
-    images = np.asarray(obs).reshape(batch, *shape)
-    padded = np.pad(images, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+    # the sample keeps the key it is given: the same minibatches with the shift as without it
+    np.testing.assert_array_equal(jax.random.key_data(keys[0]), jax.random.key_data(jax.random.key(2)))
 
-    def offset(shifted, b):  # the one offset in {0, …, 2p}² that gives this image
-        found = [
-            (dy, dx)
-            for dy in range(2 * pad + 1)
-            for dx in range(2 * pad + 1)
-            if np.array_equal(shifted[b], padded[b, dy : dy + 8, dx : dx + 8])
-        ]
-        assert len(found) == 1
-        return found[0]
+    def offsets(shifted, unshifted):  # per image, the one offset in {0, …, 2p}² that gives it
+        images = np.asarray(unshifted).reshape(batch, *shape)
+        padded = np.pad(images, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+        shifted = np.asarray(shifted).reshape(batch, *shape)
+        found = []
+        for b in range(batch):
+            fits = [
+                (dy, dx)
+                for dy in range(2 * pad + 1)
+                for dx in range(2 * pad + 1)
+                if np.array_equal(shifted[b], padded[b, dy : dy + 8, dx : dx + 8])
+            ]
+            assert len(fits) == 1
+            found.append(fits[0])
+        return found
 
-    first = [offset(np.asarray(out.obs).reshape(batch, *shape), b) for b in range(batch)]
-    second = [offset(np.asarray(out.next_obs).reshape(batch, *shape), b) for b in range(batch)]
-    assert len(set(first)) > 12 and sum(a != b for a, b in zip(first, second, strict=True)) > batch * 3 // 4
+    first, second = offsets(out.obs, obs), offsets(out.next_obs, next_obs)
+    every = {(dy, dx) for dy in range(2 * pad + 1) for dx in range(2 * pad + 1)}
+    assert set(first) == set(second) == every  # 256 draws of 25 offsets: each is seen
+    assert sum(a != b for a, b in zip(first, second, strict=True)) > batch * 3 // 4
 
 
 def test_a_pixel_run_resumes_bitwise_evaluates_and_makes_videos(tmp_path, capsys, monkeypatch):
@@ -185,6 +192,8 @@ def test_a_pixel_run_resumes_bitwise_evaluates_and_makes_videos(tmp_path, capsys
     assert [x["step"] for x in history] == [64, 96, 128] and metrics(part) == history
     assert all(np.isfinite(x["losses/critic_loss"]) for x in history)
     capsys.readouterr()
+    for name in ("shifted", "random_shift", "shift_images"):  # evaluation, videos, export: as rendered
+        monkeypatch.setattr(augment, name, lambda *a: pytest.fail("an image shifted outside the updates"))
     assert cli.main(["eval", str(part), "--episodes", "3", "--video"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[1])
     assert result["episodes"] == 3 and result["checkpoint_step"] == 128
@@ -231,12 +240,13 @@ def test_bad_pixel_settings_are_one_line_errors(tmp_path, capsys):
         (dict(pixel_size=8), "pixel_size=8"),
         (dict(frames=0), "frames=0"),
         (dict(conv="cudnn"), "conv='cudnn'; choose one of patches, xla"),
-        (dict(pixel_size=16, pixel_shift=8), "pixel_shift=8; must be in \\[0, pixel_size/2\\)"),
+        (dict(pixel_size=16, pixel_shift=8), "pixel_shift=8; must be in \\[0, 8\\) for pixel_size=16"),
         (dict(pixel_shift=-1), "pixel_shift=-1"),
     ]:
         with pytest.raises(ConfigError, match=match):
             validate(Config(pixels=True, **bad), hp)
-    with pytest.raises(ConfigError, match="pixel_shift=4; must be in .* with pixels=true"):
+    validate(Config(pixels=True, pixel_size=17, pixel_shift=8), hp)  # 8 < 17 / 2
+    with pytest.raises(ConfigError, match="pixel_shift=4 applies to pixel observations: set pixels=true"):
         validate(Config(pixel_shift=4), hp)
     with pytest.raises(ConfigError, match="conv=xla applies to the pixel encoder"):
         validate(Config(conv="xla"), hp)  # a state run has no convolution (nor a key split by it)
