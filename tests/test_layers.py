@@ -20,6 +20,7 @@ CORE = {
     "replay",
     "flat_replay",
     "noise",
+    "augment",
     "inline_eval",
     "train",
 }
