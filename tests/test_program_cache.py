@@ -327,3 +327,12 @@ def test_each_program_waits_for_its_own_compile_only(monkeypatch):
     compiler = programs._Compiler(1)
     compiler.submit(_Lowered("init"))
     assert isinstance(compiler.pending[0].job, tuple) and compiler.results()[0]() == ("init", ())
+
+
+def test_the_chunk_goes_right_after_init_when_traced_and_first_when_loaded():
+    """The chunk, the longest to compile and to load, starts before the warm-up is traced or lowered."""
+    three, four = programs.NAMES[:3], programs.NAMES
+    assert programs._order(three, traced=["warmup"]) == ["init", "chunk", "warmup"]
+    assert programs._order(four, traced=list(four)) == ["init", "chunk", "warmup", "evaluate"]
+    assert programs._order(four, traced=[]) == ["chunk", "init", "warmup", "evaluate"]
+    assert programs._order(three, traced=[]) == ["chunk", "init", "warmup"]

@@ -94,8 +94,9 @@ def build(
     # Traced here, the programs are compiled (XLA autotuning the GPU's kernels) before any runs: only
     # programs from the cache (a warm start) load while init and the warm-up run.
     compiler = _Compiler(len(names), wait_all=bool(traced))
+    order = _order(names, traced)
     try:
-        for name in names:  # init first: its outputs are the carry's shapes
+        for name in order:
             abstract = _abstract(exported["init"]) if name != "init" else None
             if name not in exported:
                 with _gc_paused():
@@ -107,8 +108,9 @@ def build(
         if traced:
             say(f"{cfg.env}: traced and exported {', '.join(traced)} in {time.perf_counter() - t:.1f} s")
         waited = time.perf_counter()
-        pending = compiler.results()
-        pending[0].wait()  # init: the carry's first program; the others may still be compiling
+        by_name = dict(zip(order, compiler.results(), strict=True))
+        pending = [by_name[name] for name in names]
+        by_name["init"].wait()  # the carry's first program; the others may still be compiling
     except BaseException:
         compiler.close(cancel=True)
         xla.close()
@@ -130,6 +132,16 @@ def build(
 
     none = [None] * (len(NAMES) - len(names))
     return Programs(*pending, *none, abstract=_abstract(exported["init"]), loaded=loaded, ready=ready)
+
+
+def _order(names: tuple[str, ...], traced: list[str]) -> list[str]:
+    """The order in which `build` traces (or lowers, from the program cache) and submits `names`: the
+    chunk, the longest of them to compile and to load, as early as it can go — right after init when
+    anything is traced (init's outputs are the chunk's input shapes), first when all are loaded (the
+    cache entry of init holds those shapes) — so that its compile or load begins before the warm-up's
+    tracing or lowering. The programs do not depend on it."""
+    first = ("init", "chunk") if traced else ("chunk", "init")
+    return [*(n for n in first if n in names), *(n for n in names if n not in first)]
 
 
 class _Compiler:
