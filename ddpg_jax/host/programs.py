@@ -11,7 +11,9 @@ can take a `lax.cond` branch once for all runs) and jitted, with the carry donat
 and the chunk. Every program goes through `jax.export` — traced to StableHLO on flat leaves — whether
 or not the cache is on, so a run from the cache runs the very program a run without it does. The
 carry's abstract shapes are always the init program's outputs (exported first, or loaded): nothing
-traces init a second time, and when all four load from the cache nothing is traced. One status line
+traces init a second time, and when all four load from the cache nothing is traced. The chunk, the
+longest to compile and to load, goes right after init (first, when all load; `_order`; the sharded
+path keeps the names' order). One status line
 per program says where it came from and how long it took.
 
 Sharded over several devices the programs are jitted directly (no export, no program cache).

@@ -157,7 +157,9 @@ def breakdown(env_name: str, algo: str, preset: str, sets: list[str], total_step
     programs, abstract = {}, None  # as `programs.build` does: the carry's shapes from init's outputs
     cache = ProgramCache(tempfile.mkdtemp(prefix="ddpg-breakdown-"))  # entries of its own
     lowered = {}
-    for name in P.NAMES[:3] if cfg.inline(jax.default_backend()) else P.NAMES:  # as `programs.build`
+    # the programs `programs.build` makes, in the names' order (build traces the chunk right after init,
+    # so there the batched step's one-time trace falls on the chunk; here it falls on the warm-up)
+    for name in P.NAMES[:3] if cfg.inline(jax.default_backend()) else P.NAMES:
         t = time.perf_counter()
         entry = P._export(name, trainer, keys, hps, abstract)
         abstract = P._abstract(entry) if name == "init" else abstract
