@@ -28,7 +28,8 @@
 #   TB_TASKS=hopper_stand TB_ARGS="--total-steps 2500000" TB_TIMEOUT=420 bash experiments/bench/gpu_calls.sh table_fast_b  # #23: hopper at the paper's budget, ~330 s
 #   bash experiments/bench/gpu_calls.sh paper_rate                             # #23: the paper preset's env steps/s, cartpole and cheetah, 5 seeds, ~300 s (ran, session 33)
 #   PP_N=4 bash experiments/bench/gpu_calls.sh paper_par                       # #23: 4 paper_rate sweeps at once in their own processes: the card shared, ~120 s
-#   ABL_TASK=cartpole_swingup ABL_STEPS=300000 bash experiments/bench/gpu_calls.sh ablation  # #23: the paper's ablation, 4 arms × 5 seeds at once, ≤ 560 s
+#   bash experiments/bench/gpu_calls.sh paper_par paper_cmdbuf                 # #23: processes sharing the card; the paper step with while loops in CUDA graphs, ~420 s
+#   ABL_TASK=cartpole_swingup bash experiments/bench/gpu_calls.sh ablation     # #23: the paper's ablation on `fast`, 4 arms × 5 seeds, one sweep, ≤ 560 s (cheetah_run: ABL_STEPS=1500000)
 #   bash experiments/bench/gpu_calls.sh start_ch                               # #19: cheetah cold + warm start, ~200 s
 #   bash experiments/bench/gpu_calls.sh rollout_ch                             # #19/#20: cheetah's env step alone (early-stage observation vs full forward), 128 and 1 024 envs, ~300 s
 #   SEED=1 bash experiments/bench/gpu_calls.sh sac_cold_ch                     # #20: Brax SAC's cold cheetah run alone, capped at 420 s, ~450 s
@@ -288,18 +289,22 @@ PY
         pids+=($!)
       done; wait "${pids[@]}"
       for i in $(seq ${PP_N:-4}); do rate_of $OUT/paper_par/p$i; done ;;
-    ablation) # #23: the paper's ablation (target network, batch norm off), `paper` preset, 5 seeds an arm; the four arms (static
-      # keys: a program each) as four processes at once on the one card, the step being latency-bound (paper_par says how well)
-      t=${ABL_TASK:-cartpole_swingup}
-      pids=(); for arm in "target_network=true norm=batch" "target_network=false norm=batch" "target_network=true norm=none" "target_network=false norm=none"; do
-        name=$(echo $arm | tr ' =' '_-'); grids=$(for kv in $arm; do echo "--grid $kv"; done)
-        XLA_PYTHON_CLIENT_MEM_FRACTION=0.2 timeout ${ABL_TIMEOUT:-540} python3 -m ddpg_jax.cli sweep --env $t --preset paper --seeds 5 \
-          --total-steps ${ABL_STEPS:-300000} $grids --set eval_every=25000 --out $OUT/ablation/$t/$name --no-progress > $OUT/ablation_$name.log 2>&1 &
-        pids+=($!)
-      done; wait "${pids[@]}"
-      for f in $OUT/ablation_*.log; do echo "$f: $(tail -1 $f | cut -c1-200)"; done
-      python3 -m ddpg_jax.cli score $OUT/ablation --plots $OUT/ablation/scores --json > $OUT/ablation.json
-      python3 -m ddpg_jax.cli score $OUT/ablation ;;
+    paper_cmdbuf) # #23 session 34: the paper step (1 env, 1 update) with XLA's while loops and conditionals in CUDA graphs vs
+      # default, cartpole; each sweep capped (session 34's cheetah chunk with the flag ran out of 250 s with no row)
+      for flags in "" "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"; do echo "XLA_FLAGS+=$flags"
+        XLA_FLAGS=$(echo ${XLA_FLAGS:-} $flags) timeout ${PC_TIMEOUT:-150} python3 -m ddpg_jax.cli sweep --env ${PC_TASK:-cartpole_swingup} \
+          --preset paper --seeds 5 --total-steps 30000 --set eval_every=10000 --out $OUT/paper_cmdbuf/w${flags:+1} --no-progress 2>&1 | tail -2
+        rate_of $OUT/paper_cmdbuf/w${flags:+1}; done ;;
+    ablation) # #23: the paper's ablation (target network off, normalisation off, both), 5 seeds an arm, in one sweep: the static
+      # grid's four programs one after another (session 34: four processes at once shared the card at 340 env steps/s each,
+      # one alone 2 173). `fast` by default (its layer norm is the normalisation switched off; ABL_NORMS="batch,none" for
+      # the paper's batch norm); ABL_PRESET=paper at ABL_STEPS for the paper's own settings (~2 000 env steps/s a run)
+      t=${ABL_TASK:-cartpole_swingup}; steps=${ABL_STEPS:+--total-steps $ABL_STEPS}
+      timeout ${ABL_TIMEOUT:-540} python3 -m ddpg_jax.cli sweep --env $t --preset ${ABL_PRESET:-fast} --seeds 5 $steps \
+        --grid target_network=true,false --grid norm=${ABL_NORMS:-layer,none} --out $OUT/ablation/$t --no-progress 2>&1 | tail -22
+      python3 -m ddpg_jax.cli score $OUT/ablation --plots $OUT/ablation/scores --json > $OUT/ablation_$t.json
+      python3 -m ddpg_jax.cli score $OUT/ablation
+      tar czf $OUT/ablation_$t.tgz --exclude checkpoints -C $OUT ablation && rm -rf $OUT/ablation ;;  # too deep to come back as files
     first_run) timeout 300 python3 -m experiments.bench.first_run --json $OUT/first_run_cartpole.json 2>&1 | cut -c1-2500 | tail -6 ;;
     first_run2) timeout 200 python3 -m experiments.bench.first_run --modes plain,sample --json $OUT/first_run2_cartpole.json 2>&1 | cut -c1-3000 | tail -3 ;;
     first_run3) timeout 150 python3 -m experiments.bench.first_run --modes plain --json $OUT/first_run3_cartpole.json 2>&1 | cut -c1-1500 | tail -2 ;;
@@ -337,7 +342,7 @@ PY
       # predicate read back by the host each iteration): the chunk's untraced env steps/s with XLA's while loops and
       # conditionals recorded into CUDA graphs (conditional nodes) against the default, same call, default first
       for flags in "" "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"; do echo "XLA_FLAGS+=$flags"
-        XLA_FLAGS="${XLA_FLAGS:-} $flags" timeout 250 python3 -m experiments.bench.device_profile --env cheetah_run --chunks 3 \
+        XLA_FLAGS=$(echo ${XLA_FLAGS:-} $flags) timeout 250 python3 -m experiments.bench.device_profile --env cheetah_run --chunks 3 \
           --json $OUT/cmdbuf_cheetah${flags:+_while}.json 2>&1 | grep -v '^{' | head -3; done ;;
     profile_cp) timeout 200 python3 -m experiments.bench.device_profile --env cartpole_swingup --chunks 3 --json $OUT/profile_cartpole.json 2>&1 | grep -v '^{' | tail -18 ;;
     profile_px) timeout 300 python3 -m experiments.bench.device_profile --env cartpole_swingup --runs 2 --chunks 2 \
