@@ -260,7 +260,7 @@ def test_obs_norm_wraps_every_agent_of_the_registry():
         assert agents.for_config(dataclasses.replace(cfg, obs_norm=False)) is agents.get(algo)
 
 
-def test_fast_takes_cheetahs_per_task_settings_over_the_recipe_for_ddpg_and_td3():
+def test_fast_takes_cheetahs_and_hoppers_per_task_settings_over_the_recipe_for_ddpg_and_td3():
     cartpole, hp = make_preset("fast", "cartpole_swingup", "ddpg")
     for algo in ("ddpg", "td3"):
         cheetah, hp_ch = make_preset("fast", "cheetah_run", algo)
@@ -271,6 +271,8 @@ def test_fast_takes_cheetahs_per_task_settings_over_the_recipe_for_ddpg_and_td3(
     assert (cartpole.num_envs, cartpole.updates_per_step, cartpole.batch_size) == (128, 16, 256)
     assert hp_ch == make_preset("fast", "cartpole_swingup", "td3")[1]._replace(gamma=0.97)  # the rest alike
     assert hp.gamma == 0.99
+    hopper, hp_hop = make_preset("fast", "hopper_stand", "ddpg")
+    assert hopper.total_steps == 2_500_000 and hopper.num_envs == 128 and hp_hop == hp  # its budget alone
     assert make_preset("fast", "cheetah_run", "naf")[0].num_envs == 128  # NAF's recipe unchanged
     assert make_preset("fast", "cheetah_run", "naf")[1].gamma == 0.99
     assert make_preset("paper", "cheetah_run", "ddpg")[0].num_envs == 1
