@@ -26,15 +26,14 @@ One option goes with the compile of each program `host.programs` and `host.plann
 (`compile_lowered`; a compile's options, unlike XLA_FLAGS, fail in Python where an XLA does not
 know them rather than abort the process):
 
-* GPU, on request (`DDPG_JAX_AOT_THUNKS=1`, not yet by default):
+* GPU, on request (`DDPG_JAX_AOT_THUNKS=1`; off by default, measured slower):
   `xla_gpu_experimental_aot_compiled_thunks`. A program's load from XLA's persistent cache costs
-  ~5 ms a kernel on an H200, 2.8–3.4 s for the `fast` chunk (`experiments/bench/program_kernels.py`,
-  benchmarks/RESULTS.md, session 33). By XLA's own description of the option, its cache entry then
-  holds the generated thunks as well, where by default it stops at the optimised HLO and the
-  kernels' binary — so, probably, a load no longer generates the thunks again kernel by kernel.
-  What it saves, and that it changes nothing else, is to be measured on a GPU: session 33's one
-  call with it on ran out of its 330 s without a row (see RESULTS.md). Where this XLA does not know
-  the option, the program compiles without it and one warning says so.
+  ~5 ms a kernel on an H200 (`experiments/bench/program_kernels.py`, benchmarks/RESULTS.md,
+  session 33). With the option, XLA's cache entry holds the generated thunks as well, where by
+  default it stops at the optimised HLO and the kernels' binary. Measured on an H200 with jax 0.11.2
+  (session 34), its entries load 1.2–1.5× slower than the default's: cartpole's `fast` chunk 3.11 s
+  against 2.09 s. It stays as a switch for measuring later XLAs. Where this XLA does not know the
+  option, the program compiles without it and one warning says so.
 """
 
 from __future__ import annotations
