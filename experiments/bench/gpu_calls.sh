@@ -27,6 +27,7 @@
 #   bash experiments/bench/gpu_calls.sh table_fast_b                           # #23: cheetah_run, walker_walk, hopper_stand, `fast`, 5 seeds, ~450 s (ran, session 33)
 #   TB_TASKS=hopper_stand TB_ARGS="--total-steps 2500000" TB_TIMEOUT=420 bash experiments/bench/gpu_calls.sh table_fast_b  # #23: hopper at the paper's budget, ~330 s
 #   bash experiments/bench/gpu_calls.sh paper_rate                             # #23: the paper preset's env steps/s, cartpole and cheetah, 5 seeds, ~300 s (ran, session 33)
+#   PS_TASK=cartpole_swingup bash experiments/bench/gpu_calls.sh paper_seg     # #23: the paper row, 1 M steps, resumed call after call on one warm machine, ≤ 560 s a call
 #   PP_N=4 bash experiments/bench/gpu_calls.sh paper_par                       # #23: 4 paper_rate sweeps at once in their own processes: the card shared, ~120 s
 #   bash experiments/bench/gpu_calls.sh paper_par paper_cmdbuf                 # #23: processes sharing the card; the paper step with while loops in CUDA graphs, ~420 s
 #   ABL_TASK=cartpole_swingup bash experiments/bench/gpu_calls.sh ablation     # #23: the paper's ablation on `fast`, 4 arms × 5 seeds, one sweep, ≤ 560 s (cheetah_run: ABL_STEPS=1500000)
@@ -282,6 +283,15 @@ PY
           --set eval_every=10000 --out $OUT/paper_rate/$t --no-progress 2>&1 | tail -2
         rate_of $OUT/paper_rate/$t
       done ;;
+    paper_seg) # #23: one task's `paper` row (5 seeds) in segments across calls on one warm machine: each call runs or resumes the
+      # sweep under /tmp (kept while the machine is held; $OUT is new each call) for PS_SECONDS, then Ctrl-C's exit lets the
+      # checkpoint being written finish (at 2 173 env steps/s a run, 1 M steps of cartpole are ~8 min: one call; sessions 33-34)
+      t=${PS_TASK:-cartpole_swingup}; root=${PS_ROOT:-/tmp/paper_runs}; dir=$root/$t
+      if [ -f $dir/sweep.json ]; then args="resume $dir"; else
+        args="sweep --env $t --preset paper --seeds 5 --total-steps ${PS_STEPS:-1000000} --set eval_every=25000 --set checkpoint_every=4 ${PS_ARGS:-} --out $dir"; fi
+      timeout -s INT ${PS_SECONDS:-540} python3 -m ddpg_jax.cli $args --no-progress 2>&1 | tail -8
+      python3 -m ddpg_jax.cli score $root --plots $OUT/paper_scores --json > $OUT/paper_$t.json && python3 -m ddpg_jax.cli score $root
+      tar czf $OUT/paper_$t.tgz --exclude checkpoints -C $root $t ;;  # too deep to come back as files; the checkpoints stay on the machine
     paper_par) # #23: PP_N copies of paper_rate's sweep at once, a process each on the one card: does the latency-bound step share it?
       pids=(); for i in $(seq ${PP_N:-4}); do
         XLA_PYTHON_CLIENT_MEM_FRACTION=0.15 timeout 300 python3 -m ddpg_jax.cli sweep --env ${PP_TASK:-cartpole_swingup} --preset paper \
