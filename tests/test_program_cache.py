@@ -16,6 +16,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 import envs
@@ -173,6 +174,30 @@ def test_a_task_record_stands_in_for_the_task_until_it_is_used(tmp_path):
     cache.store_task(task.task_key(cfg), envs.origin(env), dataclasses.replace(env.spec, obs_dim=4))
     with pytest.raises(RuntimeError, match="cache clear"):
         task.make(cfg, cache, build, record=True).reset(jax.random.key(0))
+
+
+def test_a_task_record_first_used_inside_a_trace_builds_concrete_arrays(tmp_path, monkeypatch):
+    """A recorded task is built on first use, mostly inside a program's trace (a program missed the
+    cache: a truncated entry, a new run width). Its model's arrays must be concrete there, not that
+    trace's tracers kept by the env: in session 34 they leaked into the next trace and `jax.export`
+    of a paper-preset sweep's evaluation failed ("Too many leaves for PyTreeDef")."""
+    cache, cfg = program_cache.ProgramCache(tmp_path), Config(env="pendulum_swingup")
+    build = lambda c: envs.make(c.env)  # noqa: E731
+    task.make(cfg, cache, build, record=True)
+    monkeypatch.setattr(envs.registry, "_cache", {})  # built afresh, not the first build again
+    later = task.make(cfg, cache, build, record=True)
+    assert isinstance(later, task.Deferred) and not later.loaded
+    jax.jit(lambda key: later.reset(key).obs).lower(jax.random.key(0))  # first use: inside a trace
+    arrays = jax.tree.leaves(later.env.physics.mjx_model)
+
+    def concrete(x):
+        try:
+            return np.asarray(x) is not None
+        except jax.errors.TracerArrayConversionError:  # the trace's, kept by the env
+            return False
+
+    assert len(arrays) > 100 and all(concrete(x) for x in arrays)
+    assert later.reset(jax.random.key(1)).obs.shape == (later.spec.obs_dim,)  # and usable outside it
 
 
 def test_the_listing_of_task_names_is_recorded_and_keyed_by_sources_and_versions(tmp_path, monkeypatch):

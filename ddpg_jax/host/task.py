@@ -25,6 +25,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import jax
+
 import envs
 from ddpg_jax.config import Config
 from ddpg_jax.host.logger import say
@@ -85,7 +87,12 @@ class Deferred:
         """The real env (built now if it was not)."""
         if self._env is None:
             t = time.perf_counter()
-            env = self._build(self.cfg)
+            # First use is mostly inside a program's trace: built there, the model's arrays
+            # (`mjx.put_model`) would be that trace's tracers, kept by the env and leaked into every
+            # later trace (session 34: `jax.export` of the next program failed on them). Built
+            # eagerly, they are concrete arrays, as from a task built before any trace.
+            with jax.ensure_compile_time_eval():
+                env = self._build(self.cfg)
             if env.spec != self.spec or envs.origin(env) != self.origin:
                 raise RuntimeError(
                     f"{self.cfg.env}: the program cache's record of this task differs from the task "
