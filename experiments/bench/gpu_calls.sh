@@ -24,12 +24,12 @@
 #   TASK=hopper_stand EPISODES=2 SEGMENT=20 VARIANT=hopper_stand:NAME:FIELD=VALUE,... bash experiments/bench/gpu_calls.sh anchors_seg  # #23: other settings, in a state file of their own (no anchor written)
 #   bash experiments/bench/gpu_calls.sh anchors                                # issue #23, ~560 s
 #   bash experiments/bench/gpu_calls.sh table_fast_a                           # issue #23, ~500 s
-#   bash experiments/bench/gpu_calls.sh table_fast_b                           # #23: cheetah_run, walker_walk, hopper_stand, `fast`, 5 seeds, ~450 s (ran, session 33)
-#   TB_TASKS=hopper_stand TB_ARGS="--total-steps 2500000" TB_TIMEOUT=420 bash experiments/bench/gpu_calls.sh table_fast_b  # #23: hopper at the paper's budget, ~330 s
+#   bash experiments/bench/gpu_calls.sh table_fast_b                           # #23: cheetah_run, walker_walk, hopper_stand, `fast`, 5 seeds, ~520 s (hopper's 2.5 M steps ~300 s of it; ran, sessions 33-34)
+#   TB_TASKS=hopper_stand bash experiments/bench/gpu_calls.sh table_fast_b     # #23: hopper alone at `fast`'s 2.5 M steps, ~330 s (ran, session 34)
 #   bash experiments/bench/gpu_calls.sh paper_rate                             # #23: the paper preset's env steps/s, cartpole and cheetah, 5 seeds, ~300 s (ran, session 33)
-#   PS_TASK=cartpole_swingup bash experiments/bench/gpu_calls.sh paper_seg     # #23: the paper row, 1 M steps, resumed call after call on one warm machine, ≤ 560 s a call
-#   PP_N=4 bash experiments/bench/gpu_calls.sh paper_par                       # #23: 4 paper_rate sweeps at once in their own processes: the card shared, ~120 s
-#   bash experiments/bench/gpu_calls.sh paper_par paper_cmdbuf                 # #23: processes sharing the card; the paper step with while loops in CUDA graphs, ~420 s
+#   PS_TASK=cartpole_swingup bash experiments/bench/gpu_calls.sh paper_seg     # #23: the paper row at 1 M steps (the paper's: ≤ 2.5 M), one call on cartpole; PS_STEPS, and calls that resume it on one warm machine, for more; ≤ 540 s a call
+#   PP_N=4 bash experiments/bench/gpu_calls.sh paper_par                       # #23: 4 paper_rate sweeps at once in their own processes: the card shared, ~140 s (ran, session 34: 0.63 of one alone in all)
+#   bash experiments/bench/gpu_calls.sh paper_par paper_cmdbuf                 # #23: processes sharing the card; the paper step with while loops in CUDA graphs, ~210 s (ran, session 34)
 #   ABL_TASK=cartpole_swingup bash experiments/bench/gpu_calls.sh ablation     # #23: the paper's ablation on `fast`, 4 arms × 5 seeds, one sweep, ≤ 560 s (cheetah_run: ABL_STEPS=1500000)
 #   bash experiments/bench/gpu_calls.sh start_ch                               # #19: cheetah cold + warm start, ~200 s
 #   bash experiments/bench/gpu_calls.sh rollout_ch                             # #19/#20: cheetah's env step alone (early-stage observation vs full forward), 128 and 1 024 envs, ~300 s
@@ -56,9 +56,9 @@
 #   bash experiments/bench/gpu_calls.sh first_run_spans                        # #19 (ran, session 26, H200): JAX's spans of the warm start's loading, both tasks, ~200 s
 #   FR_MODES=spans,serial bash experiments/bench/gpu_calls.sh first_run_serial  # #19: the programs loaded in turn vs side by side (does the runtime serialise the loads?), both tasks, then the XLA entries' sizes and decompression (carry .whl-zstd too); ~260 s with these modes, ~450 s with the default spans,serial,spans,serial
 #   bash experiments/bench/gpu_calls.sh kernels                                # #19: each program's kernels, cold compile and load from XLA's cache, both tasks, ~300 s
-#   TH_TASKS=cartpole_swingup bash experiments/bench/gpu_calls.sh thunks       # #19: the same with XLA's cache holding the thunks (DDPG_JAX_AOT_THUNKS=1) and without, ≤ 280 s a task (4 × 140 s for both)
-#   FR_TASKS="cheetah_run cartpole_swingup" AB_TREES="plain:. thunks:.:DDPG_JAX_AOT_THUNKS=1" bash experiments/bench/gpu_calls.sh first_run_ab  # #19: the warm start with and without, ~350 s
-#   bash experiments/bench/gpu_calls.sh cmdbuf_ch                              # #20: cheetah's chunk with while loops in CUDA graphs vs default, ~330 s
+#   TH_TASKS=cartpole_swingup bash experiments/bench/gpu_calls.sh thunks       # #19: the same with XLA's cache holding the thunks (DDPG_JAX_AOT_THUNKS=1) and without, ≤ 280 s a task (ran, session 34, cartpole: every load 1.2-1.5× slower with it)
+#   FR_TASKS="cheetah_run cartpole_swingup" AB_TREES="plain:. thunks:.:DDPG_JAX_AOT_THUNKS=1" bash experiments/bench/gpu_calls.sh first_run_ab  # #19: the warm start with and without, ~350 s (not run: the loads alone are slower with it)
+#   bash experiments/bench/gpu_calls.sh cmdbuf_ch                              # #20: cheetah's chunk with while loops in CUDA graphs vs default, ≤ 560 s (session 34: the flagged run ran out of 250 s)
 #   bash experiments/bench/gpu_calls.sh profile_ch profile_cp                  # #20: where the chunk's device time goes (busy fraction, kernels by kind), ~500 s on a slow host (session 26: profile_ch ran out of its 150 s on one); profile_px alone
 #   bash experiments/bench/gpu_calls.sh recipe_ch3                             # #20 (ran, session 25, before fast took gamma 0.97 on cheetah): gamma 0.97 and 6 updates a step vs fast, 2 seeds, ~450 s
 #   bash experiments/bench/gpu_calls.sh recipe_ch2                             # #20: cheetah, few large updates at 512-1 024 envs, 2 seeds, ~450 s
@@ -274,7 +274,7 @@ PY
       python3 -m ddpg_jax.cli score $OUT/table --plots $OUT/table/scores --json > $OUT/table_fast_a.json
       python3 -m ddpg_jax.cli score $OUT/table ;;
     table_fast_b) for t in ${TB_TASKS:-cheetah_run walker_walk hopper_stand}; do  # #23: the table's other three tasks
-        timeout ${TB_TIMEOUT:-200} python3 -m ddpg_jax.cli sweep --env $t --preset fast --seeds 5 $TB_ARGS --out $OUT/table/$t --no-progress 2>&1 | tail -4
+        timeout ${TB_TIMEOUT:-330} python3 -m ddpg_jax.cli sweep --env $t --preset fast --seeds 5 $TB_ARGS --out $OUT/table/$t --no-progress 2>&1 | tail -4
       done
       python3 -m ddpg_jax.cli score $OUT/table --plots $OUT/table/scores --json > $OUT/table_fast_b.json
       python3 -m ddpg_jax.cli score $OUT/table ;;
@@ -283,14 +283,16 @@ PY
           --set eval_every=10000 --out $OUT/paper_rate/$t --no-progress 2>&1 | tail -2
         rate_of $OUT/paper_rate/$t
       done ;;
-    paper_seg) # #23: one task's `paper` row (5 seeds) in segments across calls on one warm machine: each call runs or resumes the
-      # sweep under /tmp (kept while the machine is held; $OUT is new each call) for PS_SECONDS, then Ctrl-C's exit lets the
-      # checkpoint being written finish (at 2 173 env steps/s a run, 1 M steps of cartpole are ~8 min: one call; sessions 33-34)
+    paper_seg) # #23: one task's `paper` row (5 seeds) at PS_STEPS — 1 M by default, fewer than the paper's 2.5 M (said as such
+      # where reported) — run or resumed under /tmp (kept while the machine is held; $OUT is new each call) for PS_SECONDS a call,
+      # Ctrl-C at the limit letting the checkpoint being written finish (at 2 173 env steps/s a run, 1 M cartpole steps are ~8 min)
       t=${PS_TASK:-cartpole_swingup}; root=${PS_ROOT:-/tmp/paper_runs}; dir=$root/$t
-      if [ -f $dir/sweep.json ]; then args="resume $dir"; else
-        args="sweep --env $t --preset paper --seeds 5 --total-steps ${PS_STEPS:-1000000} --set eval_every=25000 --set checkpoint_every=4 ${PS_ARGS:-} --out $dir"; fi
-      timeout -s INT ${PS_SECONDS:-540} python3 -m ddpg_jax.cli $args --no-progress 2>&1 | tail -8
-      python3 -m ddpg_jax.cli score $root --plots $OUT/paper_scores --json > $OUT/paper_$t.json && python3 -m ddpg_jax.cli score $root
+      if ls -d $dir/groups/*/checkpoints/[0-9]* > /dev/null 2>&1; then args="resume $dir ${PS_STEPS:+--total-steps $PS_STEPS}"; else
+        args="sweep --env $t --preset paper --seeds 5 --total-steps ${PS_STEPS:-1000000} --set eval_every=25000 --set checkpoint_every=4 ${PS_ARGS:-} --out $dir --overwrite"; fi
+      timeout -s INT -k 30 ${PS_SECONDS:-480} python3 -m ddpg_jax.cli $args --no-progress 2>&1 | tail -8
+      if [ $(find $dir/runs -name summary.json | wc -l) -eq 5 ]; then  # finished: the table's row
+        python3 -m ddpg_jax.cli score $root --plots $OUT/paper_scores --json > $OUT/paper_$t.json && python3 -m ddpg_jax.cli score $root
+      else python3 -m ddpg_jax.cli report $dir --out $OUT/paper_report_$t --no-plots | tail -12; fi  # unfinished: where it stands
       tar czf $OUT/paper_$t.tgz --exclude checkpoints -C $root $t ;;  # too deep to come back as files; the checkpoints stay on the machine
     paper_par) # #23: PP_N copies of paper_rate's sweep at once, a process each on the one card: does the latency-bound step share it?
       pids=(); for i in $(seq ${PP_N:-4}); do
@@ -301,18 +303,20 @@ PY
       for i in $(seq ${PP_N:-4}); do rate_of $OUT/paper_par/p$i; done ;;
     paper_cmdbuf) # #23 session 34: the paper step (1 env, 1 update) with XLA's while loops and conditionals in CUDA graphs vs
       # default, cartpole; each sweep capped (session 34's cheetah chunk with the flag ran out of 250 s with no row)
-      for flags in "" "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"; do echo "XLA_FLAGS+=$flags"
+      for flags in "" "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"; do echo "XLA_FLAGS+=$flags"; name=default; [ -n "$flags" ] && name=while
         XLA_FLAGS=$(echo ${XLA_FLAGS:-} $flags) timeout ${PC_TIMEOUT:-150} python3 -m ddpg_jax.cli sweep --env ${PC_TASK:-cartpole_swingup} \
-          --preset paper --seeds 5 --total-steps 30000 --set eval_every=10000 --out $OUT/paper_cmdbuf/w${flags:+1} --no-progress 2>&1 | tail -2
-        rate_of $OUT/paper_cmdbuf/w${flags:+1}; done ;;
+          --preset paper --seeds 5 --total-steps 30000 --set eval_every=10000 --out $OUT/paper_cmdbuf/$name --no-progress 2>&1 | tail -2
+        rate_of $OUT/paper_cmdbuf/$name; done ;;
     ablation) # #23: the paper's ablation (target network off, normalisation off, both), 5 seeds an arm, in one sweep: the static
-      # grid's four programs one after another (session 34: four processes at once shared the card at 340 env steps/s each,
-      # one alone 2 173). `fast` by default (its layer norm is the normalisation switched off; ABL_NORMS="batch,none" for
-      # the paper's batch norm); ABL_PRESET=paper at ABL_STEPS for the paper's own settings (~2 000 env steps/s a run)
-      t=${ABL_TASK:-cartpole_swingup}; steps=${ABL_STEPS:+--total-steps $ABL_STEPS}
-      timeout ${ABL_TIMEOUT:-540} python3 -m ddpg_jax.cli sweep --env $t --preset ${ABL_PRESET:-fast} --seeds 5 $steps \
-        --grid target_network=true,false --grid norm=${ABL_NORMS:-layer,none} --out $OUT/ablation/$t --no-progress 2>&1 | tail -22
-      python3 -m ddpg_jax.cli score $OUT/ablation --plots $OUT/ablation/scores --json > $OUT/ablation_$t.json
+      # grid's four programs one after another (session 34: four processes at once ran at 0.63 of one alone in all). `fast` by
+      # default, whose layer norm is the normalisation switched off (ABL_NORMS="batch,none" for the paper's batch norm);
+      # ABL_PRESET=paper for the paper's own settings (batch norm), where four programs in turn at ~2 000 env steps/s a run fit
+      # 540 s only with ABL_STEPS ≤ ~200000. A group that goes non-finite stops the sweep (exit 3): the riskiest arm runs last
+      t=${ABL_TASK:-cartpole_swingup}; preset=${ABL_PRESET:-fast}; steps=${ABL_STEPS:+--total-steps $ABL_STEPS}
+      norms=${ABL_NORMS:-$([ $preset = paper ] && echo batch,none || echo layer,none)}
+      timeout ${ABL_TIMEOUT:-540} python3 -m ddpg_jax.cli sweep --env $t --preset $preset --seeds 5 $steps \
+        --grid target_network=true,false --grid norm=$norms --out $OUT/ablation/$t --no-progress 2>&1 | tail -22
+      python3 -m ddpg_jax.cli score $OUT/ablation --plots $OUT/ablation_scores --json > $OUT/ablation_$t.json
       python3 -m ddpg_jax.cli score $OUT/ablation
       tar czf $OUT/ablation_$t.tgz --exclude checkpoints -C $OUT ablation && rm -rf $OUT/ablation ;;  # too deep to come back as files
     first_run) timeout 300 python3 -m experiments.bench.first_run --json $OUT/first_run_cartpole.json 2>&1 | cut -c1-2500 | tail -6 ;;
@@ -352,7 +356,7 @@ PY
       # predicate read back by the host each iteration): the chunk's untraced env steps/s with XLA's while loops and
       # conditionals recorded into CUDA graphs (conditional nodes) against the default, same call, default first
       for flags in "" "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"; do echo "XLA_FLAGS+=$flags"
-        XLA_FLAGS=$(echo ${XLA_FLAGS:-} $flags) timeout 250 python3 -m experiments.bench.device_profile --env cheetah_run --chunks 3 \
+        XLA_FLAGS=$(echo ${XLA_FLAGS:-} $flags) timeout 270 python3 -m experiments.bench.device_profile --env cheetah_run --chunks 3 \
           --json $OUT/cmdbuf_cheetah${flags:+_while}.json 2>&1 | grep -v '^{' | head -3; done ;;
     profile_cp) timeout 200 python3 -m experiments.bench.device_profile --env cartpole_swingup --chunks 3 --json $OUT/profile_cartpole.json 2>&1 | grep -v '^{' | tail -18 ;;
     profile_px) timeout 300 python3 -m experiments.bench.device_profile --env cartpole_swingup --runs 2 --chunks 2 \
