@@ -121,7 +121,8 @@ FAST_BY_TASK: dict[str, dict] = {
     ),
     # The generic 300 K steps leave hopper_stand unlearned (R_av 0.005, final returns 1-7); 2.5 M,
     # the paper's budget, gave R_av 1.346 [0.740, 1.837] over 5 seeds, 3 of them at 875-899 (H200,
-    # 237 s of training for the five seeds in one program; RESULTS.md, session 34).
+    # 237 s of training for the five seeds in one program; RESULTS.md, session 34). Measured for
+    # DDPG only.
     "hopper_stand": dict(total_steps=2_500_000),
 }
 """Per-task settings of `fast` for DDPG and TD3 (config fields and hyperparameters), over the recipe above."""

@@ -29,11 +29,11 @@ know them rather than abort the process):
 * GPU, on request (`DDPG_JAX_AOT_THUNKS=1`; off by default, measured slower):
   `xla_gpu_experimental_aot_compiled_thunks`. A program's load from XLA's persistent cache costs
   ~5 ms a kernel on an H200 (`experiments/bench/program_kernels.py`, benchmarks/RESULTS.md,
-  session 33). With the option, XLA's cache entry holds the generated thunks as well, where by
-  default it stops at the optimised HLO and the kernels' binary. Measured on an H200 with jax 0.11.2
-  (session 34), its entries load 1.2–1.5× slower than the default's: cartpole's `fast` chunk 3.11 s
-  against 2.09 s. It stays as a switch for measuring later XLAs. Where this XLA does not know the
-  option, the program compiles without it and one warning says so.
+  session 33). With the option, by XLA's own description, its cache entry holds the generated
+  thunks as well, where by default it stops at the optimised HLO and the kernels' binary. Measured
+  on an H200 with jax 0.11.2 (session 34), its entries load 1.2–1.5× slower than the default's:
+  cartpole's `fast` chunk 3.11 s against 2.09 s. It stays as a switch for measuring later XLAs.
+  Where this XLA does not know the option, the program compiles without it and one warning says so.
 """
 
 from __future__ import annotations
