@@ -260,7 +260,7 @@ def test_obs_norm_wraps_every_agent_of_the_registry():
         assert agents.for_config(dataclasses.replace(cfg, obs_norm=False)) is agents.get(algo)
 
 
-def test_fast_takes_cheetahs_and_hoppers_per_task_settings_over_the_recipe_for_ddpg_and_td3():
+def test_fast_takes_cheetahs_hoppers_and_pendulums_per_task_settings_over_the_recipe_for_ddpg_and_td3():
     cartpole, hp = make_preset("fast", "cartpole_swingup", "ddpg")
     for algo in ("ddpg", "td3"):
         cheetah, hp_ch = make_preset("fast", "cheetah_run", algo)
@@ -273,6 +273,9 @@ def test_fast_takes_cheetahs_and_hoppers_per_task_settings_over_the_recipe_for_d
     assert hp.gamma == 0.99
     hopper, hp_hop = make_preset("fast", "hopper_stand", "ddpg")
     assert hopper.total_steps == 2_500_000 and hopper.num_envs == 128 and hp_hop == hp  # its budget alone
+    pendulum, hp_pend = make_preset("fast", "pendulum_swingup", "ddpg")
+    assert (pendulum.noise, pendulum.total_steps, pendulum.noise_sigma_range) == ("ou", 600_000, (0.05, 0.4))
+    assert hp_pend == hp._replace(noise_theta=0.02)  # slow OU noise, the σ range kept
     assert make_preset("fast", "cheetah_run", "naf")[0].num_envs == 128  # NAF's recipe unchanged
     assert make_preset("fast", "cheetah_run", "naf")[1].gamma == 0.99
     assert make_preset("paper", "cheetah_run", "ddpg")[0].num_envs == 1
