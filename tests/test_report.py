@@ -170,6 +170,21 @@ def test_find_and_group(tmp_path):
     assert rundir.find_runs(paths[0]) == [paths[0]]
 
 
+def test_a_seed_found_twice_in_one_config_is_refused_in_one_line(tmp_path, capsys):
+    # A sweep and its repetition scored together: seed 0 of the same config in two directories
+    # would count twice (n = 3 for two seeds). Another config's seed 0 is not a twin.
+    make_run(tmp_path / "a" / "s0", seed=0)
+    make_run(tmp_path / "a" / "s1", seed=1)
+    make_run(tmp_path / "a" / "lr" / "s0", seed=0, critic_lr=1e-3)
+    assert [g.n for g in rp.group_runs([rp.load_run(p) for p in rundir.find_runs(tmp_path / "a")])] == [2, 1]
+    make_run(tmp_path / "b" / "s0", seed=0)
+    twice = r"^seed 0 of cartpole_swingup ddpg/fast critic_lr=0.0003 is in two run directories"
+    with pytest.raises(cli.ConfigError, match=twice):
+        rp.group_runs([rp.load_run(p) for p in rundir.find_runs(tmp_path)])
+    assert cli.main(["report", str(tmp_path), "--no-plots"]) == 2
+    assert capsys.readouterr().err.count("\n") == 1
+
+
 def test_a_key_newer_than_a_run_reads_as_its_default(tmp_path):
     # A run recorded before HParams.actor_preact_l2 (and Config.n_step) existed ran at their
     # defaults, 0 and 1: it groups with a run that records them, apart from one that changed them.

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from ddpg_jax.config import Config, HParams
+from ddpg_jax.config import Config, ConfigError, HParams
 from ddpg_jax.host import rundir
 from ddpg_jax.host.plots import plot_curves
 from ddpg_jax.host.statistics import stratified_bootstrap
@@ -184,7 +184,9 @@ def group_runs(runs: Sequence[Run]) -> list[Group]:
 
     A parameter belongs in the labels of an (algo, preset) when it takes more than one value among
     that algo and preset's runs on some task; parameters that differ only between tasks (e.g. a
-    per-task episode length) do not split configs, since env already does.
+    per-task episode length) do not split configs, since env already does. A seed found twice in
+    one config (a sweep and its repetition, both under the directories given) is refused with a
+    one-line `ConfigError`: counted twice, it would narrow the interval over seeds.
     """
     by_method: dict[tuple[str, str], list[Run]] = defaultdict(list)
     for r in runs:
@@ -203,7 +205,14 @@ def group_runs(runs: Sequence[Run]) -> list[Group]:
             gkey = (r.env, algo, preset, repr(values))
             if gkey not in groups:
                 groups[gkey] = Group(r.env, algo, preset, values, [])
-            groups[gkey].runs.append(r)
+            group = groups[gkey]
+            twin = next((o for o in group.runs if o.seed == r.seed), None)
+            if twin is not None:
+                raise ConfigError(
+                    f"seed {r.seed} of {r.env} {group.label} is in two run directories ({twin.path}, "
+                    f"{r.path}): pass the directories of one of them"
+                )
+            group.runs.append(r)
     return sorted(groups.values(), key=lambda g: (g.env, g.label))
 
 
