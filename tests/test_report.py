@@ -9,7 +9,7 @@ import pytest
 
 from ddpg_jax import cli
 from ddpg_jax.host import report as rp
-from ddpg_jax.host import rundir, statistics, thresholds
+from ddpg_jax.host import rundir, score, statistics, thresholds
 
 # IQM ---------------------------------------------------------------------------------------------
 
@@ -183,6 +183,12 @@ def test_a_seed_found_twice_in_one_config_is_refused_in_one_line(tmp_path, capsy
         rp.group_runs([rp.load_run(p) for p in rundir.find_runs(tmp_path)])
     assert cli.main(["report", str(tmp_path), "--no-plots"]) == 2
     assert capsys.readouterr().err.count("\n") == 1
+    # Records without a seed (-1) are not twins; one directory spelled two ways is one directory.
+    for name in ("c1", "c2"):
+        make_run(tmp_path / "c" / name, seed=-1)
+    assert [g.n for g in rp.group_runs([rp.load_run(p) for p in rundir.find_runs(tmp_path / "c")])] == [2]
+    spelled = [str(tmp_path / "a"), str(tmp_path / "a" / "lr" / "..")]
+    assert len(score.find_runs(spelled)) == 3
 
 
 def test_a_key_newer_than_a_run_reads_as_its_default(tmp_path):

@@ -126,9 +126,10 @@ FAST_BY_TASK: dict[str, dict] = {
     "hopper_stand": dict(total_steps=2_500_000),
     # The reward is sparse (upright only) and the motor too weak to lift the pole in one swing: a
     # policy must pump energy over several swings before it sees any reward. White Gaussian noise
-    # never did (R_av -0.001 at 300 K steps, 1 seed in 2 late at 1.2 M; RESULTS.md, sessions 17-23);
-    # OU noise with a slow mean reversion θ = 0.02 (correlation time 1/θ = 50 control steps; the
-    # paper's θ 0.15: ~7) pushes one way for long enough. On the CPU, 5 seeds, 600 K steps: all
+    # found that in none of 5 seeds at 300 K steps (R_av -0.001) and in 1 of 2, late, at 1.2 M
+    # (RESULTS.md, sessions 17-23). OU noise with a slow mean reversion θ = 0.02 (correlation time
+    # ~1/θ = 50 control steps against ~7 at the paper's θ 0.15; at one σ, a stationary std 2.6× as
+    # large: the two effects are not told apart) does. On the CPU, 5 seeds, 600 K steps: all
     # five swing up (finals 821-890), R_av 0.999 [0.978, 1.023], where θ 0.15 (2 seeds, vmapped with
     # two of θ 0.02) held only starts near the top (RESULTS.md, session 35). Measured for DDPG only.
     "pendulum_swingup": dict(noise="ou", noise_theta=0.02, total_steps=600_000),

@@ -40,7 +40,7 @@ import numpy as np
 from ddpg_jax.config import Config, ConfigError, HParams
 from ddpg_jax.host import rundir
 from ddpg_jax.host.plots import plot_curves
-from ddpg_jax.host.report_markdown import to_markdown
+from ddpg_jax.host.report_markdown import STATS, to_markdown
 from ddpg_jax.host.statistics import stratified_bootstrap
 from ddpg_jax.host.thresholds import summary as threshold_summary
 
@@ -53,7 +53,6 @@ CONFIG_DEFAULTS = {
 
 # Config fields that only concern bookkeeping: runs that differ in them are still the same config.
 IGNORED_KEYS = frozenset({"checkpoint_every", "keep_checkpoints"})
-STAT_NAMES = ("mean", "median", "iqm")
 
 
 @dataclasses.dataclass
@@ -206,11 +205,11 @@ def group_runs(runs: Sequence[Run]) -> list[Group]:
             if gkey not in groups:
                 groups[gkey] = Group(r.env, algo, preset, values, [])
             group = groups[gkey]
-            twin = next((o for o in group.runs if o.seed == r.seed), None)
+            twin = next((o for o in group.runs if r.seed >= 0 and o.seed == r.seed), None)  # -1: no seed
             if twin is not None:
                 raise ConfigError(
                     f"seed {r.seed} of {r.env} {group.label} is in two run directories ({twin.path}, "
-                    f"{r.path}): pass the directories of one of them"
+                    f"{r.path}): point at one of them"
                 )
             group.runs.append(r)
     return sorted(groups.values(), key=lambda g: (g.env, g.label))
@@ -222,7 +221,7 @@ def _rng(seed: int, name: str) -> np.random.Generator:
 
 def _estimates(strata: Sequence[np.ndarray], n_boot: int, rng: np.random.Generator) -> dict[str, Any]:
     out = {}
-    for name in STAT_NAMES:
+    for name in STATS:
         point, lo, hi = stratified_bootstrap(strata, name, n_boot=n_boot, seed=rng)
         out[name] = {"point": float(point), "ci": [float(lo), float(hi)]}
     return out
@@ -329,7 +328,7 @@ def make_report(
     `thresholds` as in `summarize`.
 
     Returns the report dict (as written to report.json) and its Markdown. Raises ValueError when
-    `root` holds no usable run.
+    `root` holds no usable run, and `ConfigError` when a seed of one config is in two run directories.
     """
     root = Path(root)
     out = Path(out) if out is not None else root

@@ -7,7 +7,7 @@ from typing import Any
 
 from ddpg_jax.host.thresholds import markdown as threshold_markdown
 
-STATS = ("mean", "median", "iqm")  # the tables' columns, of `host.report.summarize`'s estimates
+STATS = ("mean", "median", "iqm")  # the estimates `host.report.summarize` makes, the tables' columns
 
 
 def _cell(est: dict[str, Any], n: int) -> str:

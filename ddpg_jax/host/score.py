@@ -87,7 +87,7 @@ def find_runs(paths: list[str | Path]) -> list[Path]:
         found = [r for r in rundir.find_runs(p) if (r / rundir.SUMMARY).is_file()]
         if not found:
             raise ConfigError(f"no run directory (summary.json) at or below {p}")
-        runs.update(found)
+        runs.update(r.resolve() for r in found)  # one directory, however it was spelled
     return sorted(runs)
 
 

@@ -5,7 +5,7 @@ A run *reaches* R at its first evaluation ≥ R; it is *stable* when the median 
 after that one is ≥ 0.9 R (undecided when it never reached R or nothing was evaluated after).
 Medians over seeds count a seed that never reached R as infinitely late.
 
-Public: `time_to_score`, `summary`, `markdown` (used by `host.report`; `time_to_score` also by the
+Public: `time_to_score`, `summary`, `markdown` (used by `host.report_markdown`; `time_to_score` also by the
 recipe search, `experiments/bench/recipe.py`).
 """
 
