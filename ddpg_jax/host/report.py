@@ -40,8 +40,8 @@ import numpy as np
 from ddpg_jax.config import Config, ConfigError, HParams
 from ddpg_jax.host import rundir
 from ddpg_jax.host.plots import plot_curves
-from ddpg_jax.host.report_markdown import STATS, to_markdown
-from ddpg_jax.host.statistics import stratified_bootstrap
+from ddpg_jax.host.report_markdown import to_markdown
+from ddpg_jax.host.statistics import STATISTICS, stratified_bootstrap
 from ddpg_jax.host.thresholds import summary as threshold_summary
 
 # Fill the keys a run's config.json predates (they ran at these defaults); its names stay its own.
@@ -221,7 +221,7 @@ def _rng(seed: int, name: str) -> np.random.Generator:
 
 def _estimates(strata: Sequence[np.ndarray], n_boot: int, rng: np.random.Generator) -> dict[str, Any]:
     out = {}
-    for name in STATS:
+    for name in STATISTICS:
         point, lo, hi = stratified_bootstrap(strata, name, n_boot=n_boot, seed=rng)
         out[name] = {"point": float(point), "ci": [float(lo), float(hi)]}
     return out

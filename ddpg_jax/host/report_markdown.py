@@ -5,9 +5,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from ddpg_jax.host.statistics import STATISTICS  # mean, median, IQM: the tables' columns, in order
 from ddpg_jax.host.thresholds import markdown as threshold_markdown
-
-STATS = ("mean", "median", "iqm")  # the estimates `host.report.summarize` makes, the tables' columns
 
 
 def _cell(est: dict[str, Any], n: int) -> str:
@@ -43,7 +42,7 @@ def to_markdown(report: dict[str, Any], title: str = "") -> str:
     ]
     for c in report["configs"]:
         n = c["n"]
-        cells = [_cell(c[which][stat], n) for which in ("final", "best") for stat in STATS]
+        cells = [_cell(c[which][stat], n) for which in ("final", "best") for stat in STATISTICS]
         steps = f"{c['env_steps']:.0f}" if c["env_steps"] is not None else "-"
         mark = " (incomplete)" if c["incomplete"] else ""
         label = _md_escape(c["label"]) + mark
@@ -69,7 +68,7 @@ def to_markdown(report: dict[str, Any], title: str = "") -> str:
             "|---|---|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for a in report["aggregates"]:
-            cells = [_cell(a[which][stat], a["n"]) for which in ("final", "best") for stat in STATS]
+            cells = [_cell(a[which][stat], a["n"]) for which in ("final", "best") for stat in STATISTICS]
             envs = ", ".join(_md_escape(e) for e in a["envs"])
             lines.append(f"| {_md_escape(a['label'])} | {envs} | {a['n']} | {' | '.join(cells)} |")
     lines += threshold_markdown(report["configs"])
